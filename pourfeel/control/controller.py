@@ -31,12 +31,15 @@ from enum import IntEnum, StrEnum
 import numpy as np
 
 from pourfeel.config import Params, param
+from pourfeel.control.approach import ApproachParams, FastApproach
 from pourfeel.control.feedback import FeedbackReading, WeightFeedback
 from pourfeel.control.onset import OnsetDetector, OnsetParams
+from pourfeel.control.outflow import CupModel, OutflowParams
 from pourfeel.control.pid import PID, WRIST_SPEED_LIMIT, PIDGains
 from pourfeel.control.profiles import Trapezoid
 from pourfeel.errors import ConfigError, PourfeelError, PourRefused
 from pourfeel.robot.base import WRIST_JOINT, Robot, SensorSnapshot
+from pourfeel.units import GRAVITY, WATER_DENSITY
 
 _NAN = float("nan")
 
@@ -168,8 +171,51 @@ class ControllerParams(Params):
         source="a cup dumped at once pours < 5 N/s and the F/T's 1.3 Hz filter smooths further; "
                "20 N/s is a 0.2 N step within one tick, 20x the noise of a learned estimate",
     )
+    noise_k_level: float = param(
+        8.0, lo=1.0, hi=100.0, unit="1",
+        doc="the plausible range widens to this many times the feedback's RMS over the pre-tilt "
+            "hold when that is wider than the fixed bounds",
+        source="8 sigma of a Gaussian is never met in a pour's ~3000 readings; the fixed bounds "
+               "govern at the default sensor noise (the paper's behaviour)",
+    )
+    noise_k_rate: float = param(
+        8.0, lo=1.0, hi=100.0, unit="1",
+        doc="the jump limit widens to this many times the std of the feedback's sample-to-sample "
+            "rate over the hold",
+        source="as noise_k_level; a torque source 4-10x noisier than the default jumps 20-26 N/s "
+               "between readings, which the fixed 20 N/s limit took for a fault",
+    )
+    noise_k_onset: float = param(
+        2.0, lo=1.0, hi=100.0, unit="1",
+        doc="the onset threshold rises to this many times the std of the onset slope over the hold",
+        source="measured on Analytical Fz at 10x the torque noise: at 6 sigma no onset was found "
+               "before the noise crossed the target (-22 ml); at 2 sigma an early onset hands over "
+               "to the PID, which pours (errors +9, +1, +2 ml). At the default noise 2 sigma stays "
+               "below the fixed threshold (F/T and Analytical Fz: <= 0.14 N/s)",
+    )
+    max_noise_n: float = param(
+        0.3, lo=0.001, hi=10.0, unit="N",
+        doc="feedback whose RMS over the hold exceeds this is too noisy to pour by (~30 ml)",
+        source="a broken estimator, not a noisy one: the noisiest working source here (Analytical "
+               "Fz at 10x the torque noise) stays below 0.1 N",
+    )
+    stop: str = param(
+        "paper", choices=("paper", "predictive"),
+        doc="when to stop: the feedback reaches the target (the paper), or the feedback plus the "
+            "predicted water still to land (beyond the paper; needs the cup's model)",
+        source="paper Fig. 2; pourfeel.control.outflow for the prediction",
+    )
+    approach: str = param(
+        "paper", choices=("paper", "fast"),
+        doc="how to reach the onset: the paper's slow tilt from upright, or a fast tilt to a margin "
+            "short of the stated fill's onset angle (beyond the paper; needs the cup's model and "
+            "the source's fill)",
+        source="paper §III; pourfeel.control.approach",
+    )
     onset: OnsetParams = field(default_factory=OnsetParams)
     pid: PIDGains = field(default_factory=PIDGains)
+    outflow: OutflowParams = field(default_factory=OutflowParams)
+    fast: ApproachParams = field(default_factory=ApproachParams)
 
 
 def _check_targets(target_n: float, rate_nps: float, source_n: float | None) -> float:
@@ -201,13 +247,28 @@ class PourController:
     :attr:`state`, :attr:`feedback_n`, :attr:`reference_n` (NaN outside PID), :attr:`command`.
     """
 
-    def __init__(self, params: ControllerParams | None = None, control_period: float = 0.01):
+    def __init__(self, params: ControllerParams | None = None, control_period: float = 0.01,
+                 cup: CupModel | None = None):
         p = params if params is not None else ControllerParams()
         if not (math.isfinite(control_period) and control_period > 0.0):
             raise ConfigError(f"control_period must be a finite number of seconds > 0, got {control_period!r}")
+        if cup is None and (p.stop == "predictive" or p.approach == "fast"):
+            raise ConfigError(
+                f"stop={p.stop!r} / approach={p.approach!r} need the source cup's model "
+                "(PourController(..., cup=CupModel(container))); stop='paper', approach='paper' do not"
+            )
         self.params = p
         self.control_period = float(control_period)
+        self.cup = cup
         self.onset = OnsetDetector(p.onset, control_period)
+        self._onset_threshold0 = self.onset.threshold
+        # the outflow the predictive stop reads: a least-squares slope that never latches
+        self.flow = OnsetDetector(OnsetParams(window_s=p.outflow.flow_window_s), control_period)
+        self.flow.threshold = math.inf
+        self._hold_slope = OnsetDetector(p.onset, control_period)
+        self._hold_slope.threshold = math.inf
+        self._predictive = p.stop == "predictive"
+        self.reset_hold()
         self.pid = PID(p.pid)
         # Plain floats for the hot path.
         self._tilt_speed = float(p.tilt_speed)
@@ -241,13 +302,88 @@ class PourController:
         self.stop_tilt = _NAN
         self.done_t = _NAN
         self.upright = False
+        self.predicted_n = _NAN
+        self.fast_until = _NAN
+        self.noise: dict[str, float] = {}
+        self._too_noisy = ""
+        self._fast: FastApproach | None = None
         self._ref: Trapezoid | None = None
         self._ret: Trapezoid | None = None
         self._t_prev = _NAN
         self._prev_v = _NAN
         self._prev_vt = _NAN
         self.onset.reset()
+        self.onset.threshold = self._onset_threshold0
+        self.flow.reset()
         self.pid.reset()
+
+    def reset_hold(self) -> None:
+        """Forget what :meth:`observe_hold` has seen (a new pour's hold begins)."""
+        self._h_n = 0
+        self._h_sum2 = 0.0
+        self._h_rate = [0, 0.0, 0.0]  # count, sum, sum of squares of the sample-to-sample rate
+        self._h_slope = [0, 0.0, 0.0]
+        self._h_prev: tuple[float, float] | None = None
+        self._hold_slope.reset()
+
+    def observe_hold(self, reading: FeedbackReading) -> None:
+        """One reading of the still hold before the tilt (baseline frozen): measures the noise the
+        safety and onset checks then allow for (:meth:`start`)."""
+        if not (reading.ok and reading.value_n == reading.value_n):
+            return
+        t, v = reading.t, reading.value_n
+        prev = self._h_prev
+        if prev is not None and t <= prev[0]:
+            return  # no new sample
+        self._h_n += 1
+        self._h_sum2 += v * v
+        if prev is not None:
+            r = (v - prev[1]) / (t - prev[0])
+            h = self._h_rate
+            h[0] += 1
+            h[1] += r
+            h[2] += r * r
+        self._h_prev = (t, v)
+        self._hold_slope.push(t, v)
+        sl = self._hold_slope.slope
+        if sl == sl:
+            h = self._h_slope
+            h[0] += 1
+            h[1] += sl
+            h[2] += sl * sl
+
+    def _apply_hold_noise(self) -> None:
+        """Widen the plausibility, jump and onset limits to the measured noise (never narrow them)."""
+        p = self.params
+        if self._h_n < 2:
+            return
+
+        def std(h: list) -> float:
+            n = h[0]
+            if n < 2:
+                return 0.0
+            m = h[1] / n
+            return math.sqrt(max(h[2] / n - m * m, 0.0))
+
+        rms = math.sqrt(self._h_sum2 / self._h_n)
+        rate_sd = std(self._h_rate)
+        slope_sd = std(self._h_slope)
+        self.noise = {"rms_n": rms, "rate_std_nps": rate_sd, "slope_std_nps": slope_sd}
+        if rms > p.max_noise_n:
+            self._too_noisy = (
+                f"feedback RMS {rms:.3f} N over the still hold exceeds {p.max_noise_n:.3f} N: too noisy "
+                "to pour by (a broken or mis-calibrated source)"
+            )
+        # The fixed limits were set for sources as noisy as the defaults; only a source noisier than
+        # they allow for gets limits that follow its noise (so the paper's pours are unchanged).
+        noisy = p.noise_k_level * rms > -self._lo or p.noise_k_rate * rate_sd > self._max_rate
+        self.noise["scaled"] = float(noisy)
+        if not noisy:
+            return
+        self._lo = min(self._lo, -p.noise_k_level * rms)
+        self._hi = self._hi + max(0.0, p.noise_k_level * rms - p.plausible_margin_n)
+        self._max_rate = max(self._max_rate, p.noise_k_rate * rate_sd)
+        self.onset.threshold = max(self._onset_threshold0, p.noise_k_onset * slope_sd)
 
     def max_ticks(self) -> int:
         """An upper bound on the ticks from :meth:`start` to ``DONE`` (for preallocation)."""
@@ -264,13 +400,19 @@ class PourController:
         target_n: float,
         pour_rate_nps: float | None = None,
         source_n: float | None = None,
+        delay_s: float = 0.05,
     ) -> None:
         """Begin a pour at robot time ``t`` [s] (the wrist upright and still).
 
         Args:
             target_n: weight to pour [N], > 0.
             pour_rate_nps: pour rate [N/s] (default ``params.pour_rate_nps``).
-            source_n: weight in the source container [N] if known; bounds the plausible feedback.
+            source_n: weight in the source container [N] if known; bounds the plausible feedback
+                (and is the fill the fast approach plans with).
+            delay_s: the feedback's lag behind the water leaving the lip [s] (predictive stop).
+
+        The readings given to :meth:`observe_hold` since the last :meth:`reset_hold` set how much
+        noise the checks allow for.
 
         Raises:
             PourRefused: a non-finite or non-positive target or rate, or a target above the source.
@@ -287,12 +429,29 @@ class PourController:
             if self.source_n is not None
             else self.params.max_plausible_n
         )
+        self._lo = float(self.params.min_plausible_n)
+        self._max_rate = float(self.params.max_feedback_rate_nps)
+        self._apply_hold_noise()
         self._goal = self.target_n - self._tol
+        self._delay = max(float(delay_s), 0.0) if math.isfinite(delay_s) else 0.0
         self.outcome = None
         self.detail = ""
         self.t_start = float(t)
         self._t_prev = float(t)
+        if self.params.approach == "fast" and self.source_n is not None:
+            self._fast = self._plan_fast()
         self.state = State.TILT
+
+    def _plan_fast(self) -> FastApproach | None:
+        """The fast tilt to the stated fill's onset angle less the margins (None: nothing to gain)."""
+        fp = self.params.fast
+        vol = self.source_n / (WATER_DENSITY * GRAVITY)  # type: ignore[operator]
+        upper = vol + fp.sigma_k * fp.fill_sigma_ml * 1e-6
+        switch = self.cup.onset_angle(upper) - fp.margin  # type: ignore[union-attr]
+        if not switch > 0.0:
+            return None
+        self.fast_until = switch
+        return FastApproach(fp, switch, self._tilt_speed, self.control_period)
 
     # -- the tick --------------------------------------------------------------------------------
 
@@ -360,15 +519,27 @@ class PourController:
                     Outcome.SOURCE_EMPTY, snapshot,
                     f"no pour onset up to the max tilt {math.degrees(self._max_tilt):.1f} deg",
                 )
+            if self._too_noisy:
+                return self._begin_return(Outcome.FEEDBACK_IMPLAUSIBLE, snapshot, self._too_noisy)
+            self.flow.push(reading.t, v)
             if not self.onset.push(reading.t, v):
-                self.command = self._tilt_speed
-                return self._tilt_speed
+                cmd = self._tilt_speed if self._fast is None else self._fast.command(tilt)
+                self.command = cmd
+                return cmd
             self._begin_pid(t, tilt, v)
-        elif tilt >= self._max_tilt:
-            return self._begin_return(
-                Outcome.MAX_TILT, snapshot,
-                f"max tilt {math.degrees(self._max_tilt):.1f} deg reached before the target",
-            )
+        else:
+            if tilt >= self._max_tilt:
+                return self._begin_return(
+                    Outcome.MAX_TILT, snapshot,
+                    f"max tilt {math.degrees(self._max_tilt):.1f} deg reached before the target",
+                )
+            self.flow.push(reading.t, v)
+            if self._predictive and self._predict_stop(v, tilt):
+                return self._begin_return(
+                    Outcome.TARGET_REACHED, snapshot,
+                    f"feedback {v:.4f} N + predicted {self.predicted_n:.4f} N still to land >= "
+                    "target - tolerance",
+                )
 
         # State PID
         ref = self._ref.value(t - self.onset_t)  # type: ignore[union-attr]
@@ -378,6 +549,21 @@ class PourController:
             cmd = 0.0
         self.command = cmd
         return cmd
+
+    def _predict_stop(self, v: float, tilt: float) -> bool:
+        """Predictive stop: would the water still to land after a stop now reach the goal?"""
+        q = self.flow.slope
+        if not q > 0.0:
+            return False
+        p = self.params
+        # cheap bound first: the tail never outlasts the return to the onset-free upright pose
+        if v + q * (self._delay + tilt / p.return_speed + 2.0) < self._goal:
+            return False
+        v0 = max(-WRIST_SPEED_LIMIT, min(WRIST_SPEED_LIMIT, self.command))
+        ret = Trapezoid(tilt, 0.0, p.return_speed, p.return_accel, v0)
+        rem = self.cup.remaining_n(q, self._delay, tilt, ret)  # type: ignore[union-attr]
+        self.predicted_n = rem
+        return v + rem >= self._goal
 
     # -- transitions -----------------------------------------------------------------------------
 
@@ -620,11 +806,14 @@ def run_pour(
         if n_base:
             feedback.reset()
             feedback.start_baseline()
+        controller.reset_hold()
         for k in range(n_base + n_pre):
             snap = robot.read()
             reading = feedback.update(snap)
             if k == n_base - 1:
                 feedback.freeze_baseline()
+            elif k >= n_base:
+                controller.observe_hold(reading)
             robot.command_wrist_velocity(0.0)
             row = rows[i]
             row[0], row[1], row[3], row[4] = snap.t, reading.value_n, 0.0, snap.tilt
@@ -633,7 +822,8 @@ def run_pour(
                 callback(snap, reading, controller)
             robot.tick()
 
-        controller.start(robot.now(), target_n, pour_rate_nps, source_n)
+        controller.start(robot.now(), target_n, pour_rate_nps, source_n,
+                         delay_s=float(getattr(feedback, "delay_s", 0.05)))
         while True:
             if i >= cap:
                 raise PourfeelError(
