@@ -33,8 +33,11 @@ from pourfeel.control.feedback import (
     FTFeedback,
     LearnedFeedback,
     WeightFeedback,
+    plate_delay_s,
 )
+from pourfeel.control.outflow import CupModel
 from pourfeel.data import schema
+from pourfeel.data.groundtruth import fall_time
 from pourfeel.data.logger import PourLogger, TickExtras
 from pourfeel.errors import ConfigError
 from pourfeel.kinematics import EndEffectorWrench
@@ -143,7 +146,8 @@ def make_feedback(kind: str, cell: SimCell, models: dict | None = None) -> Weigh
         raise ConfigError(f"unknown feedback {kind!r}; valid feedback sources are {list(FEEDBACKS)}")
     check_feedback_for_arm(kind, cell.config)
     if kind == "ft":
-        return FTFeedback()
+        fp = cell.config.ft_plate
+        return FTFeedback(delay_s=plate_delay_s(fp.cutoff_hz, fp.filter_order))
     wrench = EndEffectorWrench(cell.nominal).wrench
     if kind == "analytical-fz":
         return AnalyticalFzFeedback(wrench)
@@ -160,7 +164,20 @@ def make_feedback(kind: str, cell: SimCell, models: dict | None = None) -> Weigh
                           f"{cell.config.arm.name} arm; use models trained with --arm {cell.config.arm.name}")
     cols = {"tactile": schema.TACTILE_FEATURES, "proprioceptive": schema.PROPRIOCEPTIVE_FEATURES,
             "multimodal": schema.MULTIMODAL_FEATURES}[kind]
-    return LearnedFeedback(est.predict_one, FeatureBuilder(list(cols), wrench_fn=wrench), name=kind)
+    # the estimators learn the plate's signal a fall time later: it lags the water that has left
+    # by the plate's filter less the fall, and the 100 ms feature windows add half theirs
+    fp = cell.config.ft_plate
+    fall = float(fall_time(cell.lip_height_above_receiver(cell.waypoints["pour"], 0.0)))
+    delay = 0.05 + max(plate_delay_s(fp.cutoff_hz, fp.filter_order) - fall, 0.0)
+    return LearnedFeedback(est.predict_one, FeatureBuilder(list(cols), wrench_fn=wrench), name=kind,
+                           delay_s=delay)
+
+
+def cup_model(cell: SimCell, params: ControllerParams) -> CupModel | None:
+    """The controller's model of the source cup when its stop or approach needs one."""
+    if params.stop == "paper" and params.approach == "paper":
+        return None
+    return CupModel(cell.container, params.outflow)
 
 
 def _finish(cell: SimCell, source_ml: float, target_ml: float | None, outcome: str, feedback: str,
@@ -228,7 +245,7 @@ def closed_loop_pour(
     changes = {k: v for k, v in (("kp", kp), ("ki", ki), ("kd", kd)) if v is not None}
     if changes:
         cp = dataclasses.replace(cp, pid=dataclasses.replace(gains, **changes))
-    ctl = PourController(cp, control_period=cell.dt)
+    ctl = PourController(cp, control_period=cell.dt, cup=cup_model(cell, cp))
     robot = SimRobot(cell)
     logger = None
     if log:

@@ -312,6 +312,7 @@ class PourController:
         self._t_prev = _NAN
         self._prev_v = _NAN
         self._prev_vt = _NAN
+        self._tilt_prev = _NAN
         self.onset.reset()
         self.onset.threshold = self._onset_threshold0
         self.flow.reset()
@@ -534,13 +535,15 @@ class PourController:
                     f"max tilt {math.degrees(self._max_tilt):.1f} deg reached before the target",
                 )
             self.flow.push(reading.t, v)
-            if self._predictive and self._predict_stop(v, tilt):
+            rate = (tilt - self._tilt_prev) / dt if self._tilt_prev == self._tilt_prev else self.command
+            if self._predictive and self._predict_stop(v, tilt, rate):
                 return self._begin_return(
                     Outcome.TARGET_REACHED, snapshot,
                     f"feedback {v:.4f} N + predicted {self.predicted_n:.4f} N still to land >= "
                     "target - tolerance",
                 )
 
+        self._tilt_prev = tilt
         # State PID
         ref = self._ref.value(t - self.onset_t)  # type: ignore[union-attr]
         self.reference_n = ref
@@ -550,18 +553,21 @@ class PourController:
         self.command = cmd
         return cmd
 
-    def _predict_stop(self, v: float, tilt: float) -> bool:
+    def _predict_stop(self, v: float, tilt: float, wrist_speed: float) -> bool:
         """Predictive stop: would the water still to land after a stop now reach the goal?"""
         q = self.flow.slope
         if not q > 0.0:
             return False
         p = self.params
+        unseen = q * self._delay * p.outflow.lag_factor
         # cheap bound first: the tail never outlasts the return to the onset-free upright pose
-        if v + q * (self._delay + tilt / p.return_speed + 2.0) < self._goal:
+        if v + unseen + q * (tilt / p.return_speed + 2.0) < self._goal:
             return False
-        v0 = max(-WRIST_SPEED_LIMIT, min(WRIST_SPEED_LIMIT, self.command))
+        # the wrist as it moves now (its servo lags the command), braked by the return profile
+        v0 = max(-WRIST_SPEED_LIMIT, min(WRIST_SPEED_LIMIT, wrist_speed))
         ret = Trapezoid(tilt, 0.0, p.return_speed, p.return_accel, v0)
-        rem = self.cup.remaining_n(q, self._delay, tilt, ret)  # type: ignore[union-attr]
+        left = None if self.source_n is None else self.source_n - v
+        rem = self.cup.remaining_n(q, unseen, tilt, ret, left)  # type: ignore[union-attr]
         self.predicted_n = rem
         return v + rem >= self._goal
 

@@ -103,10 +103,13 @@ class FTFeedback:
 
     name = "ft"
 
-    def __init__(self, sign: float = 1.0):
+    def __init__(self, sign: float = 1.0, delay_s: float = 0.0):
         if sign not in (1.0, -1.0):
             raise PourfeelError(f"FTFeedback sign must be +1 or -1, got {sign!r}")
         self.sign = float(sign)
+        self.delay_s = float(delay_s)
+        """Lag of the reading behind the water leaving the lip [s]: the fall to the receiver and
+        the plate's low-pass (see :func:`plate_delay_s`); the predictive stop adds what it hides."""
         self.reset()
 
     def reset(self) -> None:
@@ -229,6 +232,8 @@ class AnalyticalFzFeedback:
 
     def __init__(self, wrench_fn: WrenchFn, torque_window: int = 100):
         self._w = _TorqueWrench(wrench_fn, torque_window)
+        self.delay_s = 0.5e-3 * torque_window
+        """Lag behind the water leaving the cup [s]: half the 1 kHz torque window."""
 
     def reset(self) -> None:
         self._w.reset()
@@ -414,10 +419,14 @@ class LearnedFeedback:
         name: the estimator's name (``"proprioceptive"``, ``"tactile"``, ``"multimodal"``).
     """
 
-    def __init__(self, predict_fn: PredictFn, features: FeatureBuilder, name: str = "learned"):
+    def __init__(self, predict_fn: PredictFn, features: FeatureBuilder, name: str = "learned",
+                 delay_s: float = 0.05):
         self.predict_fn = predict_fn
         self.features = features
         self.name = name
+        self.delay_s = float(delay_s)
+        """Lag behind the water leaving the cup [s]: half the 100 ms feature windows (the
+        estimators learn the shifted ground truth: the water that has left the source)."""
 
     def reset(self) -> None:
         self.features.reset()
@@ -444,3 +453,15 @@ class LearnedFeedback:
             return FeedbackReading(t, _NAN, False)
         v = float(self.predict_fn(fb.features()))
         return FeedbackReading(t, v, math.isfinite(v))
+
+
+_BUTTERWORTH_A1 = {1: 1.0, 2: math.sqrt(2.0), 3: 2.0, 4: 2.6131259}
+"""Coefficient of s in the normalised Butterworth polynomial of each order: its DC group delay
+is ``a1 / omega_c`` (order 4: 2.6131)."""
+
+
+def plate_delay_s(cutoff_hz: float, order: int) -> float:
+    """Lag of an F/T plate reading behind the water leaving the lip [s]: the low-pass's group
+    delay at low frequency. The fall itself hides nothing: a stream that falls for ``t_f`` lands
+    with speed ``g t_f``, and its impact on the plate weighs ``m_dot t_f``, the water in flight."""
+    return _BUTTERWORTH_A1[order] / (2.0 * math.pi * cutoff_hz)

@@ -16,15 +16,19 @@ flow comes from the feedback's slope, the tilt from the joint angles.
 
 Prediction, for a stop at tilt ``theta0`` with measured outflow ``Q0``:
 
+0. the outflow is the feedback's least-squares slope over ``flow_window_s``;
 1. the head at the stop solves ``c_d q_ideal(h0, theta0) = Q0`` (bisection: q rises with h);
 2. along the planned return ``theta(t)`` (the controller's own trapezoid), the surface stays
    level and its height over the lip falls as the cup turns back and as water leaves:
    ``h(t) = h0 - (V_ret(theta(t)) - V_ret(theta0)) / A - (outflow so far) / A``, with ``V_ret``
    the volume the cup holds at a tilt and ``A`` the free surface's area at the stop;
 3. the tail is the outflow integrated until ``h`` falls to the hold-back head;
-4. what the feedback has not yet seen of the water already gone adds ``Q0 * delay``: the
-   source's own lag (about half its 100 ms window for the torque-based estimates; the fall to
-   the receiver plus the 1.3 Hz filter for the F/T plate).
+4. what the feedback has not yet seen of the water already gone adds the flow integrated over
+   the source's own lag: half the 100 ms torque window for Analytical Fz; the 1.3 Hz filter's
+   group delay for the F/T plate (the fall hides nothing there: a stream that falls for ``t_f``
+   lands at ``g t_f`` and its impact weighs the water in flight); for the learned estimators,
+   which learn the plate's signal a fall time later, the filter's delay less the fall plus half
+   their 100 ms windows.
 
 Not modelled (documented limits): slosh (the surface is taken level with the cup's tilt), the
 change of the discharge coefficient with the head, and flow over the far side of the rim.
@@ -36,7 +40,6 @@ world), and ``benchmarks/bench_beyond.py`` reports the stop's sensitivity to the
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 from pourfeel.config import Params, param
@@ -65,6 +68,14 @@ class OutflowParams(Params):
         doc="window of the least-squares slope of the feedback that measures the outflow",
         source="30 readings at 100 Hz: a slope noise of ~0.03 N/s on a learned estimate, and "
                "short against the ~1 s over which the flow changes near the target",
+    )
+    lag_factor: float = param(
+        0.6, lo=0.0, hi=2.0, unit="1",
+        doc="fraction of the feedback's lag whose flow counts as not yet seen",
+        source="calibrated on 16 campaign-style F/T pours of campaign seed 777 (not the protocols): "
+               "mean error +2.9 / +0.9 / -1.2 / -3.3 ml at 0.25 / 0.5 / 0.75 / 1.0. The slope of a "
+               "flow slowing towards the target lags it, and a noisy prediction fires on its "
+               "upward excursions: both make the full lag count too much",
     )
     step_s: float = param(
         0.005, lo=0.0005, hi=0.05, unit="s",
@@ -115,14 +126,20 @@ class CupModel:
                 hi = mid
         return self._hw + 0.5 * (lo + hi)
 
-    def tail_m3(self, q0_m3s: float, theta0: float, ret: Trapezoid) -> float:
+    def tail_m3(self, q0_m3s: float, theta0: float, ret: Trapezoid, volume_m3: float | None = None) -> float:
         """Volume [m^3] that leaves the lip after a stop at tilt ``theta0`` with outflow ``q0_m3s``,
-        while the wrist follows ``ret`` (tilt [rad] against time since the stop)."""
+        while the wrist follows ``ret`` (tilt [rad] against time since the stop).
+
+        ``volume_m3``: the water still in the cup, if known (the stated fill less the poured
+        estimate); it sets the free surface's area. Without it the cup is taken to hold what it
+        retains at ``theta0`` (exact only for a slow pour: a fast one carries a head above it).
+        """
         if not (q0_m3s > 0.0 and theta0 > 0.0):
             return 0.0
         cup = self.container
         v_ret0 = cup.retained_volume_fast(theta0)
-        area = cup.lookup(v_ret0, theta0)[1]
+        v = v_ret0 if volume_m3 is None or not volume_m3 > 0.0 else min(volume_m3, cup.total_volume)
+        area = cup.lookup(v, theta0)[1]
         if not area > 1e-6:
             return 0.0
         h = self.head_for_flow(q0_m3s, theta0)
@@ -142,21 +159,20 @@ class CupModel:
                 break
         return out
 
-    def remaining_n(self, q0_nps: float, delay_s: float, theta0: float, ret: Trapezoid) -> float:
-        """Weight [N] still to land after a stop now: the unseen water plus the tail.
+    def remaining_n(self, q_lip_nps: float, unseen_n: float, theta0: float, ret: Trapezoid,
+                    source_left_n: float | None = None) -> float:
+        """Weight [N] still to land after a stop now: the water the feedback has not yet seen plus
+        the tail.
 
         Args:
-            q0_nps: outflow the feedback measures [N/s] (negative readings count as 0).
-            delay_s: the feedback's lag behind the water leaving the lip [s].
+            q_lip_nps: outflow over the lip now [N/s] (negative counts as 0).
+            unseen_n: water gone but not yet in the feedback [N] (its lag times the flow).
             theta0: tilt at the stop [rad].
             ret: the return-upright profile a stop now would run.
+            source_left_n: weight still in the cup [N], if known.
         """
-        if not q0_nps > 0.0:
-            return 0.0
-        q0 = q0_nps / _WG
-        return _WG * (q0 * max(delay_s, 0.0) + self.tail_m3(q0, theta0, ret))
-
-
-def fall_time_s(height_m: float) -> float:
-    """Free-fall time over ``height_m`` [m] from rest [s] (0 for no height)."""
-    return math.sqrt(2.0 * height_m / GRAVITY) if height_m > 0.0 else 0.0
+        unseen = max(unseen_n, 0.0)
+        if not q_lip_nps > 0.0:
+            return unseen
+        vol = None if source_left_n is None else (source_left_n - unseen) / _WG
+        return unseen + _WG * self.tail_m3(q_lip_nps / _WG, theta0, ret, vol)
