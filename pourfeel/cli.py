@@ -118,6 +118,18 @@ err = Console(stderr=True, soft_wrap=True, highlight=False)  # soft wrap: an err
 WorldOpt = Annotated[Path | None, typer.Option("--world", help="TOML file overriding world parameters.")]
 ArmOpt = Annotated[str | None, typer.Option("--arm", help="Robot arm of the cell: gen3 | fr3 (overrides the world file's [arm] name; default gen3).")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")]
+StopOpt = Annotated[str, typer.Option("--stop", help="Closed loop: when to stop: paper (the feedback reaches the target) | predictive (the feedback plus the water predicted still to land; beyond the paper).")]
+ApproachOpt = Annotated[str, typer.Option("--approach", help="Closed loop: how to reach the flow onset: paper (slow tilt from upright) | fast (a fast tilt to a margin short of the source's onset angle; beyond the paper).")]
+
+
+def _controller(stop: str, approach: str) -> Any:
+    """The pour controller's settings for ``--stop`` / ``--approach`` (checked: one line if not valid)."""
+    from pourfeel.control.controller import ControllerParams
+
+    for opt, value, valid in (("--stop", stop, ("paper", "predictive")), ("--approach", approach, ("paper", "fast"))):
+        if value not in valid:
+            raise PourfeelError(f"{opt} {value!r} is not valid; valid values are {' | '.join(valid)}")
+    return ControllerParams(stop=stop, approach=approach)
 
 
 def _fail(exc: Exception | str, as_json: bool = False, *, code: int = EXIT_BAD_INPUT, result: Any = None) -> NoReturn:
@@ -256,6 +268,8 @@ def pour(
     robot: Annotated[str | None, typer.Option("--robot", help="Pour on a real arm instead of the simulated cell: franka:HOST (an FR3 through franky-control, or `pourfeel serve franka`'s address) or kortex:HOST (a Kinova Gen3 through Kinova's kortex_api wheel; login from KORTEX_USER / KORTEX_PASSWORD or a prompt). Feedback analytical-fz or proprioceptive.")] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="With --robot: print the planned waypoints and limits, move nothing.")] = False,
     plot: Annotated[Path | None, typer.Option(help="Write a plot of the pour's signals to this file (.png, .pdf or .svg; folders created).")] = None,
+    stop: StopOpt = "paper",
+    approach: ApproachOpt = "paper",
     as_json: JsonOpt = False,
 ) -> None:
     """One pour in the simulated cell (closed loop by default; --open-loop for a constant tilt).
@@ -279,11 +293,12 @@ def pour(
                             speed_mlps=speed_mlps, feedback=feedback, models=models, kp=kp, ki=ki, kd=kd,
                             seed=seed, tilt_speed_dps=tilt_speed_dps, max_tilt_deg=max_tilt_deg,
                             pour_ml=pour_ml, receiver_xy=receiver_xy)
+        cp = _controller(stop, approach)
         if robot is not None or dry_run:
             return _robot_pour(robot, dry_run, world=world, source_ml=source_ml, target_ml=target_ml,
                                speed_mlps=speed_mlps, feedback=feedback, models=models,
                                location=_location(location, receiver_xy), grasp=grasp, open_loop=open_loop,
-                               plot=plot, as_json=as_json)
+                               plot=plot, as_json=as_json, controller=cp)
         if plot is not None:
             from pourfeel.evaluation.figures import PLOT_SUFFIXES
             from pourfeel.outputs import check_output_file
@@ -298,7 +313,7 @@ def pour(
         else:
             res = closed_loop_pour(w, source_ml=source_ml, target_ml=target_ml, speed_mlps=speed_mlps,
                                    feedback=feedback, models=load_models_dir(models), location=loc, grasp=grasp,
-                                   seed=seed, kp=kp, ki=ki, kd=kd, record=plot is not None)
+                                   seed=seed, kp=kp, ki=ki, kd=kd, controller=cp, record=plot is not None)
     except PourfeelError as exc:
         _fail(exc, as_json)
     out = res.to_json()
@@ -330,7 +345,8 @@ def _print_pour(out: dict[str, Any]) -> None:
 
 
 _CLOSED_LOOP_ONLY = (("target_ml", "--target-ml"), ("speed_mlps", "--speed-mlps"), ("feedback", "--feedback"),
-                     ("models", "--models"), ("kp", "--kp"), ("ki", "--ki"), ("kd", "--kd"))
+                     ("models", "--models"), ("kp", "--kp"), ("ki", "--ki"), ("kd", "--kd"), ("stop", "--stop"),
+                     ("approach", "--approach"))
 _OPEN_LOOP_ONLY = (("tilt_speed_dps", "--tilt-speed-dps"), ("max_tilt_deg", "--max-tilt-deg"), ("pour_ml", "--pour-ml"))
 MAX_TILT_DEG = 150.0
 """Largest open-loop tilt [deg] (``open_loop_pour``'s range)."""
@@ -600,6 +616,8 @@ def evaluate(
     arm: ArmOpt = None,
     robot: Annotated[str | None, typer.Option("--robot", help="Evaluate on a real arm: kortex:HOST (with --scale; each pour weighed by it, the operator prompted between trials).")] = None,
     scale: Annotated[str | None, typer.Option("--scale", help="The receiver's scale on hardware: ati:HOST[:PORT].")] = None,
+    stop: StopOpt = "paper",
+    approach: ApproachOpt = "paper",
     as_json: JsonOpt = False,
 ) -> None:
     """Closed-loop pours of a protocol with every feedback source; Table I style results.
@@ -613,6 +631,7 @@ def evaluate(
     try:
         _seed("--seed", seed)
         _workers("--workers", workers)
+        cp = _controller(stop, approach)
         from pourfeel.pour import check_feedback_for_arm, feedbacks_for
 
         w = _world(world, arm)
@@ -626,11 +645,12 @@ def evaluate(
         hw = _hardware_rig(robot, scale, "evaluate")
         if hw is not None:
             result = _evaluate_on_hardware(hw, ctx, models, protocol, out, srcs, seed, _world(world, "gen3"),
-                                           robot or "", as_json)
+                                           robot or "", as_json, cp)
         else:
             result = run_evaluate(models, protocol, out, srcs,
                                   seed, workers, w, progress=not as_json,
-                                  console=console if not as_json else None, sources_given=_given(ctx, "sources"))
+                                  console=console if not as_json else None, sources_given=_given(ctx, "sources"),
+                                  controller=cp)
     except ResultsNotWritten as exc:  # the pours ran; the message says where their metrics are
         _fail(exc, as_json, code=EXIT_FAILED)
     except PourfeelError as exc:
@@ -694,7 +714,8 @@ def _kortex_robot(host: str, dry_run: bool = False):
     return KortexRobot(host, creds)
 
 
-def _evaluate_on_hardware(hw, ctx, models, protocol, out, srcs, seed, w, robot: str, as_json: bool) -> dict:
+def _evaluate_on_hardware(hw, ctx, models, protocol, out, srcs, seed, w, robot: str, as_json: bool,
+                          controller: Any = None) -> dict:
     """``evaluate --robot --scale``: the protocol poured on the arm, one trial at a time, weighed by
     the scale; the same metrics.json, tables and figures as in simulation."""
     from pourfeel.evaluation.cli_support import _write_outputs, check_evaluate_out, plan_sources
@@ -717,9 +738,9 @@ def _evaluate_on_hardware(hw, ctx, models, protocol, out, srcs, seed, w, robot: 
     srcs = plan_sources(srcs, mdl, _given(ctx, "sources"))
     factory, sc, operator = hw
     with sc:
-        res = run_eval(mdl, proto, w, sources=srcs, seed=seed, progress=False, workers=1,
+        res = run_eval(mdl, proto, w, sources=srcs, seed=seed, progress=False, workers=1, controller=controller,
                        trial_runner=hardware_eval_runner(robot_factory=factory, scale=sc, operator=operator,
-                                                         robot_name=robot))
+                                                         controller=controller, robot_name=robot))
     metrics = res.to_json()
     if not as_json:
         print_evaluation(res, console=console)
@@ -781,7 +802,7 @@ def _driver_output_to_stderr():
 
 def _robot_pour(robot: str | None, dry_run: bool, *, world: Path | None, source_ml: float, target_ml: float | None,
                 speed_mlps: float, feedback: str, models: Path | None, location: Any, grasp: str,
-                open_loop: bool, plot: Path | None, as_json: bool) -> None:
+                open_loop: bool, plot: Path | None, as_json: bool, controller: Any = None) -> None:
     """``pourfeel pour --robot KIND:HOST [--dry-run]``: the closed loop on a real arm."""
     from pourfeel.pour import load_models_dir
     from pourfeel.robot.hardware import parse_robot_spec
@@ -807,7 +828,7 @@ def _robot_pour(robot: str | None, dry_run: bool, *, world: Path | None, source_
     mdl = load_models_dir(models)
     if dry_run:
         plan, _ = plan_pour(w, source_ml=source_ml, target_ml=target_ml, speed_mlps=speed_mlps, feedback=feedback,
-                            location=location, grasp=grasp)
+                            location=location, grasp=grasp, controller=controller)
         out = {"robot": robot, "dry_run": True, **plan.to_json()}
         if spec.kind == "kortex":
             out["driver"] = {"stale_after_s": driver.stale_after_s, "ports": {"tcp": 10000, "udp": 10001}}
@@ -826,7 +847,7 @@ def _robot_pour(robot: str | None, dry_run: bool, *, world: Path | None, source_
         res = hardware_pour(driver if driver is not None else FrankaRobot(spec.host), w, source_ml=source_ml,
                             target_ml=target_ml,
                             speed_mlps=speed_mlps, feedback=feedback, models=mdl, location=location, grasp=grasp,
-                            robot_name=robot)
+                            controller=controller, robot_name=robot)
     out = res.to_json()
     warnings = sorted(getattr(driver, "warnings", ()) or ())
     if warnings:  # the arm's warning banks: not a stop, but the user must see them

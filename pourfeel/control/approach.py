@@ -44,9 +44,11 @@ class ApproachParams(Params):
                "inside the angle margin",
     )
     margin: float = param(
-        0.14, lo=0.0, hi=1.0, unit="rad",
-        doc="the fast tilt ends this far (8 deg) short of the onset angle of the upper fill",
-        source="covers the surface's slosh after braking (a few degrees) and the cup's servo lag",
+        0.07, lo=0.0, hi=1.0, unit="rad",
+        doc="the fast tilt ends this far (4 deg) short of the onset angle of the upper fill",
+        source="for slosh after braking and the cup's servo lag. Measured on 16 campaign-style F/T "
+               "pours (campaign seed 777): with no margin at all the flow still began >= 4.0 deg "
+               "past the switch (the fill's 3 sigma); with 4 deg, >= 7.8 deg",
     )
     sigma_k: float = param(
         3.0, lo=0.0, hi=10.0, unit="1",

@@ -304,6 +304,7 @@ class PourController:
         self.upright = False
         self.predicted_n = _NAN
         self.fast_until = _NAN
+        self.fast_end_t = _NAN
         self.noise: dict[str, float] = {}
         self._too_noisy = ""
         self._fast: FastApproach | None = None
@@ -524,7 +525,12 @@ class PourController:
                 return self._begin_return(Outcome.FEEDBACK_IMPLAUSIBLE, snapshot, self._too_noisy)
             self.flow.push(reading.t, v)
             if not self.onset.push(reading.t, v):
-                cmd = self._tilt_speed if self._fast is None else self._fast.command(tilt)
+                if self._fast is None:
+                    cmd = self._tilt_speed
+                else:
+                    cmd = self._fast.command(tilt)
+                    if tilt >= self.fast_until and self.fast_end_t != self.fast_end_t:
+                        self.fast_end_t = t
                 self.command = cmd
                 return cmd
             self._begin_pid(t, tilt, v)

@@ -76,7 +76,7 @@ def _write_outputs(out: Path, metrics: dict[str, Any], result: Any) -> list[Path
 
 def run_evaluate(models_dir: Path | None, protocol: str | Protocol, out: Path | None, sources: Sequence[str],
                  seed: int, workers: int, world: WorldConfig, progress: bool = True, console: Any = None,
-                 *, sources_given: bool = True) -> dict[str, Any]:
+                 *, sources_given: bool = True, controller: Any = None) -> dict[str, Any]:
     """Evaluate, print Table I (when ``console`` is given), write ``metrics.json``, ``table1.md``
     and a per-trial error chart under ``out``; return the metrics.
 
@@ -96,7 +96,8 @@ def run_evaluate(models_dir: Path | None, protocol: str | Protocol, out: Path | 
     proto = protocol if isinstance(protocol, Protocol) else load_protocol(protocol, LOCATION_NAMES, GRASP_NAMES)
     models = load_models_dir(models_dir) if models_dir is not None else None
     srcs = plan_sources(srcs, models, sources_given)
-    result = evaluate(models, proto, world, sources=srcs, seed=seed, progress=progress, workers=workers)
+    result = evaluate(models, proto, world, sources=srcs, seed=seed, progress=progress, workers=workers,
+                      controller=controller)
     metrics = result.to_json()
     if console is not None:
         print_evaluation(result, console=console)

@@ -15,6 +15,7 @@ results do not depend on the worker count (wall times aside).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import multiprocessing
 import os
@@ -26,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from pourfeel.control.controller import ControllerParams
 from pourfeel.errors import ConfigError, PourfeelError
 from pourfeel.evaluation.protocols import Protocol, ProtocolTrial, load_protocol
 from pourfeel.pour import FEEDBACKS, LEARNED, closed_loop_pour
@@ -210,6 +212,7 @@ class EvaluationResult:
         seed: the evaluation seed.
         wall_s: wall-clock time of the evaluation [s].
         workers: processes used.
+        stop, approach: the controller's stop rule and approach (``paper`` for the paper's).
     """
 
     protocol: str
@@ -219,6 +222,8 @@ class EvaluationResult:
     seed: int = 0
     wall_s: float = 0.0
     workers: int = 1
+    stop: str = "paper"
+    approach: str = "paper"
 
     def to_json(self) -> dict[str, Any]:
         """The ``metrics.json`` layout: ``{"protocol", "sources": {source: {"trials", "avg_ml",
@@ -231,6 +236,8 @@ class EvaluationResult:
             "seed": self.seed,
             "wall_s": self.wall_s,
             "workers": self.workers,
+            "stop": self.stop,
+            "approach": self.approach,
         }
 
     @classmethod
@@ -246,7 +253,8 @@ class EvaluationResult:
         if not names and sources:
             names = tuple(t.name for t in next(iter(sources.values())).trials)
         return cls(str(d.get("protocol", "")), sources, dict(d.get("skipped") or {}), names,
-                   int(d.get("seed", 0)), float(d.get("wall_s") or 0.0), int(d.get("workers", 1)))
+                   int(d.get("seed", 0)), float(d.get("wall_s") or 0.0), int(d.get("workers", 1)),
+                   str(d.get("stop", "paper")), str(d.get("approach", "paper")))
 
     def summary(self) -> dict[str, dict[str, Any]]:
         """source -> summary numbers (no per-trial list)."""
@@ -297,7 +305,8 @@ def trial_location(trial: ProtocolTrial) -> str | tuple[float, float]:
 
 
 def run_trial(trial: ProtocolTrial, index: int, source: str, world: WorldConfig,
-              models: Mapping[str, Any] | None, seed: int) -> TrialOutcome:
+              models: Mapping[str, Any] | None, seed: int,
+              controller: ControllerParams | None = None) -> TrialOutcome:
     """One closed-loop pour of ``trial`` fed by ``source``; a refused or failing pour is recorded
     (error_ml None, outcome ``"error"``) rather than raised, so one bad trial keeps the table."""
     t0 = time.perf_counter()
@@ -306,7 +315,7 @@ def run_trial(trial: ProtocolTrial, index: int, source: str, world: WorldConfig,
         res = closed_loop_pour(
             world, source_ml=trial.source_ml, target_ml=trial.target_ml, speed_mlps=trial.speed_mlps,
             feedback=source, models=dict(models) if models else None, location=trial_location(trial),
-            grasp=trial_grasp(trial, world), seed=s,
+            grasp=trial_grasp(trial, world), seed=s, controller=controller,
         )
     except PourfeelError as exc:
         return TrialOutcome(trial.name, index, None, False, "error", 0.0, None, trial.target_ml,
@@ -324,12 +333,13 @@ def run_trial(trial: ProtocolTrial, index: int, source: str, world: WorldConfig,
 _W: dict[str, Any] = {}
 
 
-def _init_worker(world: WorldConfig, models: Mapping[str, Any] | None, seed: int) -> None:
-    _W.update(world=world, models=models, seed=seed)
+def _init_worker(world: WorldConfig, models: Mapping[str, Any] | None, seed: int,
+                 controller: ControllerParams | None = None) -> None:
+    _W.update(world=world, models=models, seed=seed, controller=controller)
 
 
 def _pool_task(trial: ProtocolTrial, index: int, source: str) -> tuple[str, TrialOutcome]:
-    return source, run_trial(trial, index, source, _W["world"], _W["models"], _W["seed"])
+    return source, run_trial(trial, index, source, _W["world"], _W["models"], _W["seed"], _W["controller"])
 
 
 def _check_sources(sources: Sequence[str]) -> tuple[str, ...]:
@@ -355,6 +365,7 @@ def evaluate(
     progress: bool = True,
     workers: int = 1,
     trial_runner: Any = None,
+    controller: ControllerParams | None = None,
 ) -> EvaluationResult:
     """Pour every trial of ``protocol`` with every feedback source in ``sources``.
 
@@ -371,7 +382,10 @@ def evaluate(
             for any count.
         trial_runner: replaces :func:`run_trial` (same arguments, returns a
             :class:`TrialOutcome`), e.g. a pour on a real arm weighed by a scale
-            (:mod:`pourfeel.hardware.trials`); it runs in this process, one pour at a time.
+            (:mod:`pourfeel.hardware.trials`); it runs in this process, one pour at a time,
+            and is built with the controller settings it pours with.
+        controller: the pour controller's settings (default the paper's: ``stop`` and
+            ``approach`` ``paper``); e.g. ``ControllerParams(stop="predictive", approach="fast")``.
 
     Returns:
         An :class:`EvaluationResult`; ``.to_json()`` is the ``metrics.json`` layout.
@@ -398,7 +412,7 @@ def evaluate(
     results: dict[str, dict[int, TrialOutcome]] = {s: {} for s in run_srcs}
     t0 = time.perf_counter()
     n_workers = 1 if trial_runner is not None else max(1, min(workers, len(tasks)))
-    one = trial_runner or run_trial
+    one = trial_runner or functools.partial(run_trial, controller=controller)
     prog = task_id = None
     if progress and tasks:
         from rich.progress import (
@@ -423,7 +437,7 @@ def evaluate(
             # spawn: safe next to threads (Rich's refresh thread, BLAS pools) that fork can deadlock on
             ctx = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_init_worker,
-                                     initargs=(world, used, seed)) as pool:
+                                     initargs=(world, used, seed, controller)) as pool:
                 futs = [pool.submit(_pool_task, t, i, s) for t, i, s in tasks]
                 for f in as_completed(futs):
                     s, out = f.result()
@@ -438,6 +452,7 @@ def evaluate(
         protocol=protocol.name, sources=by_source, skipped=skipped,
         trial_names=tuple(t.name for t in protocol.trials), seed=seed,
         wall_s=time.perf_counter() - t0, workers=n_workers,
+        stop=(controller or ControllerParams()).stop, approach=(controller or ControllerParams()).approach,
     )
 
 

@@ -54,6 +54,7 @@ def run_hardware_trial(spec: TrialSpec, *, robot_factory: Callable[[], Any], sca
 
     ``controller``: the pour controller's settings (default the paper's); the trial's P and D
     gains replace its PID gains as in simulation."""
+    from pourfeel.pour import cup_model
     from pourfeel.robot.session import plan_pour
 
     operator(_prompt(spec))
@@ -70,7 +71,7 @@ def run_hardware_trial(spec: TrialSpec, *, robot_factory: Callable[[], Any], sca
     wrench = EndEffectorWrench(cell.nominal).wrench
     logger = PourLogger(wrench)
     fb = FTFeedback()
-    ctl = PourController(cp, control_period=robot.control_period)
+    ctl = PourController(cp, control_period=robot.control_period, cup=cup_model(cell, cp))
     extras = TickExtras()
 
     def fill(snap, c: PourController, feedback_n: float) -> None:

@@ -282,14 +282,15 @@ def hardware_pour(robot: HardwareRobot, world: WorldConfig, *, source_ml: float,
     Raises only for what is refused before anything moves (``PourfeelError``); every fault after
     the connection becomes the result's ``outcome`` with the robot left upright or stopped.
     """
-    from pourfeel.pour import make_feedback
+    from pourfeel.pour import cup_model, make_feedback
 
     wall0 = time.perf_counter()
     sp = params or SessionParams()
     plan, cell = plan_pour(world, source_ml=source_ml, target_ml=target_ml, speed_mlps=speed_mlps,
                            feedback=feedback, location=location, grasp=grasp, controller=controller, params=sp)
     fb = make_feedback(feedback, cell, models)
-    ctl = PourController(plan.controller, control_period=robot.control_period)
+    ctl = PourController(plan.controller, control_period=robot.control_period,
+                         cup=cup_model(cell, plan.controller))
 
     seen: dict[str, float | None] = {"stop_n": None, "last_n": None, "onset": None, "t0": None, "t_done": None}
 
