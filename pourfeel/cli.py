@@ -607,7 +607,7 @@ def train(
 def evaluate(
     ctx: typer.Context,
     models: Annotated[Path | None, typer.Option(help="Models folder (from `pourfeel train`).")] = None,
-    protocol: Annotated[str, typer.Option(help="table2 | novel-locations | novel-grasps | a TOML file.")] = "table2",
+    protocol: Annotated[str, typer.Option(help="table2 | novel-locations | novel-grasps (the paper's) | user (beyond the paper) | a TOML file.")] = "table2",
     out: Annotated[Path | None, typer.Option(help="Folder for metrics.json, tables and figures.")] = None,
     sources: Annotated[str, typer.Option(help="Comma-separated feedback sources.")] = "analytical-fz,tactile,proprioceptive,multimodal,ft",
     seed: Annotated[int, typer.Option(help="Evaluation seed, 0 .. 2**63-1.")] = 0,

@@ -31,6 +31,11 @@ from pourfeel.control.controller import MIN_TARGET_ML
 from pourfeel.errors import ConfigError, ConfigFileError
 
 BUILTIN = ("table2", "novel-locations", "novel-grasps")
+"""The paper's protocols (its Tables I and III)."""
+
+EXTRA = ("user",)
+"""Built-in protocols beyond the paper's: ``user``, pours a user would ask for (the "Beyond the
+paper" section of ``pourfeel reproduce``)."""
 
 SPEED_RANGE_MLPS = (1.0, 200.0)
 """Pour rates a trial may ask for [ml/s] (the paper's are 15-80)."""
@@ -259,7 +264,7 @@ def load_protocol(name_or_path: str | Path, locations: tuple[str, ...] | None = 
             (:class:`ConfigFileError` when the file cannot be read or is not TOML).
     """
     text_name = str(name_or_path)
-    if text_name in BUILTIN:
+    if text_name in BUILTIN + EXTRA:
         res = resources.files("pourfeel.protocols").joinpath(f"{text_name}.toml")
         with resources.as_file(res) as p:
             raw = load_toml(p)
@@ -272,7 +277,7 @@ def load_protocol(name_or_path: str | Path, locations: tuple[str, ...] | None = 
             absent = False
         if absent:
             raise ConfigFileError(
-                f"{file_label(text_name)}: no such file, and not a built-in protocol ({', '.join(BUILTIN)})"
+                f"{file_label(text_name)}: no such file, and not a built-in protocol ({', '.join(BUILTIN + EXTRA)})"
             )
         raw = load_toml(path)
         label, where = path.stem, file_label(path)

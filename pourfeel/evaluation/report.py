@@ -245,6 +245,50 @@ def _ft_section(res: EvaluationResult | None) -> str:
             "plate's 1.3 Hz filter), so an estimator of the weight leaving the source can do better or worse._")
 
 
+_BEYOND_TITLES = {"table2": "Table II trials", "novel-locations": "Novel locations", "novel-grasps": "Novel grasps",
+                  "user": "User protocol (`protocols/user.toml`)"}
+
+
+def _mean_duration(sr: Any) -> float | None:
+    d = [t.duration_s for t in sr.trials if t.duration_s is not None and math.isfinite(t.duration_s)]
+    return sum(d) / len(d) if d else None
+
+
+def _acc(r: Any) -> str:
+    return f"{fmt(r.avg_ml, 1)} / {fmt(r.rmse_ml, 1)} / {fmt(r.std_ml, 1)}" if r else "–"
+
+
+def _beyond_section(beyond: Mapping[str, Any] | None) -> str:
+    """Both controllers on every protocol: accuracy, duration, and whatever went wrong."""
+    if not beyond or not beyond.get("protocols"):
+        return "_Not evaluated._"
+    new = beyond.get("controller", {}).get("new", {})
+    L = [f"The paper's controller (stop when the feedback reaches the target; slow tilt from upright) next to "
+         f"the new one (stop `{new.get('stop')}`: the feedback plus the water predicted still to land; approach "
+         f"`{new.get('approach')}`: a fast tilt to a margin short of the stated fill's onset angle). The paper's "
+         "tables above are the paper's controller alone. Duration: tilt start to upright [s].", ""]
+    for name, both in beyond["protocols"].items():
+        p_res, n_res = as_result(both["paper"]), as_result(both["new"])
+        L += [f"### {_BEYOND_TITLES.get(name, name)}", "",
+              "| Source | paper: Avg / RMSE / Std [ml] | paper: duration [s] | new: Avg / RMSE / Std [ml] | "
+              "new: duration [s] | duration |", "|:---|---:|---:|---:|---:|---:|"]
+        notes = []
+        for src, nr in n_res.sources.items():
+            pr = p_res.sources.get(src)
+            dp, dn = (_mean_duration(pr) if pr else None), _mean_duration(nr)
+            change = f"{(dn / dp - 1) * 100:+.0f} %" if dp and dn else "–"
+            L.append(f"| {src} | {_acc(pr)} | {fmt(dp, 1)} | {_acc(nr)} | {fmt(dn, 1)} | {change} |")
+            bad = [t for t in nr.trials if t.outcome != "target_reached" or t.all_poured
+                   or (t.spilled_ml is not None and math.isfinite(t.spilled_ml) and t.spilled_ml > 0.5)]
+            notes += [f"{src} {t.name}: {t.outcome}"
+                      + (", all poured" if t.all_poured else "")
+                      + (f", spilled {t.spilled_ml:.1f} ml" if t.spilled_ml and math.isfinite(t.spilled_ml) and t.spilled_ml > 0.5 else "")
+                      for t in bad]
+        L += ["", ("New controller, every trial reached its target with no spill and nothing all poured."
+                   if not notes else "New controller, trials that did not end cleanly: " + "; ".join(notes) + "."), ""]
+    return "\n".join(L).rstrip()
+
+
 def render_report(metrics: Mapping[str, Any], figures: Mapping[str, str] | None = None,
                   title: str = "pourfeel: Pouring by Feel, reproduced in simulation") -> str:
     """The Markdown text of the report from the ``metrics.json`` layout.
@@ -300,6 +344,8 @@ def render_report(metrics: Mapping[str, Any], figures: Mapping[str, str] | None 
     L += ["", "## Differences from the paper", ""]
     diffs = differences(t2, {"novel-locations": nl, "novel-grasps": ng}, scores)
     L += [f"- {d}" for d in diffs] if diffs else ["_Nothing to compare._"]
+    if metrics.get("beyond"):
+        L += ["", "## Beyond the paper", "", _beyond_section(metrics.get("beyond"))]
     fig5_names = _get(metrics, "figures_info", "fig5_electrodes")
     if "fig5" in figs:
         L += ["", "## Tactile variability (Fig. 5)", ""]

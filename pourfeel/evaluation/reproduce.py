@@ -38,7 +38,7 @@ from pourfeel.data.campaign import CampaignParams
 from pourfeel.data.collect import collect
 from pourfeel.data.dataset import Dataset
 from pourfeel.errors import CheckpointError, ConfigError, DatasetError
-from pourfeel.evaluation.protocols import BUILTIN, load_protocol
+from pourfeel.evaluation.protocols import BUILTIN, EXTRA, load_protocol
 from pourfeel.evaluation.report import FIGURES, METRICS_FILE, REPORT_FILE, write_report
 from pourfeel.evaluation.runner import (
     DEFAULT_SOURCES,
@@ -388,7 +388,12 @@ def reproduce(
         figs[key] = FIGURES[key][0]
         timings["figures"] += time.perf_counter() - t_fig
 
-    # 5. Fig. 5 and one pour's traces
+    # 5. beyond the paper: the paper's controller and the new one (predictive stop, fast approach)
+    te = time.perf_counter()
+    beyond = beyond_the_paper(models, world, evals, sz, seed, progress, n_workers)
+    timings["beyond the paper"] = time.perf_counter() - te
+
+    # 6. Fig. 5 and one pour's traces
     t_fig = time.perf_counter()
     if "tactile" in kinds:  # Fig. 5 is the BioTacs' signals: only on an arm that has them
         fig_info["fig5_electrodes"] = F.plot_tactile_variability(root / FIGURES["fig5"][0], world, seed=seed)
@@ -410,6 +415,7 @@ def reproduce(
         "sources": t2.summary(),
         **{name: ev.to_json() for name, ev in evals.items()},
         "offline": offline,
+        "beyond": beyond,
         "dataset": {**ds.summary(), "trials_used": sum(i < sz.trials for i in ds.completed_indices()),
                     "campaign_report": report.to_dict()},
         "training": training,
@@ -437,3 +443,44 @@ def reproduce(
         "figures": {k: str(root / v) for k, v in figs.items()},
     }
     return metrics
+
+
+BEYOND_CONTROLLER = {"stop": "predictive", "approach": "fast"}
+"""The controller of the "Beyond the paper" section (its "new" columns)."""
+
+BEYOND_SOURCES: tuple[str, ...] = ("ft", "analytical-fz", "proprioceptive", "hybrid")
+"""Sources compared with both controllers (those the run has: a learned one needs its model)."""
+
+
+def beyond_the_paper(models: Mapping[str, Any], world: WorldConfig, paper_evals: Mapping[str, EvaluationResult],
+                     sz: ReproduceSizes, seed: int, progress: bool, workers: int) -> dict[str, Any]:
+    """Every protocol (the paper's three and ``user``) poured with the paper's controller and with
+    :data:`BEYOND_CONTROLLER`; the paper's tables are untouched (their pours are reused for the
+    paper's column where the same source ran them).
+
+    Returns ``{"controller": {"paper": ..., "new": ...}, "sources": [...], "protocols": {name:
+    {"paper": evaluation JSON, "new": evaluation JSON}}}``; every trial carries ``error_ml`` and
+    ``duration_s`` (tilt start to upright).
+    """
+    from pourfeel.control.controller import ControllerParams
+    from pourfeel.pour import LEARNED, feedbacks_for
+
+    usable = feedbacks_for(world)
+    srcs = [s for s in BEYOND_SOURCES if s in usable and (s not in LEARNED or s in models)]
+    new_cp = ControllerParams(**BEYOND_CONTROLLER)
+    out: dict[str, Any] = {"controller": {"paper": {"stop": "paper", "approach": "paper"}, "new": dict(BEYOND_CONTROLLER)},
+                           "sources": srcs, "protocols": {}}
+    for name in (*BUILTIN, *EXTRA):
+        proto = load_protocol(name, LOCATION_NAMES, GRASP_NAMES)
+        proto = subset(proto, sz.table2_trials) if name == "table2" else subset(proto, sz.novel_trials, spread=True)
+        done = paper_evals.get(name)
+        reuse = [s for s in srcs if done is not None and s in done.sources]
+        todo = [s for s in srcs if s not in reuse]
+        paper = evaluate(models, proto, world, todo, seed, progress, workers=workers) if todo else None
+        by_source = {s: (done.sources[s] if s in reuse else paper.sources[s]) for s in srcs  # type: ignore[union-attr]
+                     if s in reuse or (paper is not None and s in paper.sources)}
+        paper_res = EvaluationResult(proto.name, by_source, trial_names=tuple(t.name for t in proto.trials),
+                                     seed=seed, wall_s=(paper.wall_s if paper else 0.0), workers=workers)
+        new = evaluate(models, proto, world, srcs, seed, progress, workers=workers, controller=new_cp)
+        out["protocols"][name] = {"paper": paper_res.to_json(), "new": new.to_json()}
+    return out
