@@ -207,12 +207,14 @@ def closed_loop_pour(
     controller: ControllerParams | None = None,
     log: bool = False,
     record: bool = False,
+    view: Any = None,
 ) -> PourResult:
     """One closed-loop pour (paper Fig. 2) fed by ``feedback``.
 
     Refused before anything moves (``PourRefused``) when the target exceeds the source or the
     receiver's capacity. With a ``logger`` (:class:`~pourfeel.data.logger.PourLogger`) the pour is
     logged as the paper's campaign does: 1 s baseline, 2 s before the tilt, 4 s after the target.
+    A ``view`` (:class:`~pourfeel.live.PourView`) is fed every control tick; it only reads.
     """
     wall0 = time.perf_counter()
     world = world or WorldConfig()
@@ -253,7 +255,11 @@ def closed_loop_pour(
             logger.tick(snap, extras)
         if rec is not None:
             rec(snap, int(c.state), reading.value_n, c.reference_n)
+        if view is not None:
+            view.controller_tick(snap, reading, c)
 
+    if view is not None:
+        view.begin(cell=cell, target_ml=target_ml, source_ml=source_ml, feedback=feedback)
     trace = run_pour(robot, ctl, fb, ml_to_newton(target_ml), pour_rate_nps=ml_to_newton(speed_mlps),
                      source_n=ml_to_newton(source_ml), baseline_s=1.0, pre_tilt_s=2.0, callback=on_tick)
     if logger is not None:
@@ -272,6 +278,8 @@ def closed_loop_pour(
                   wall0, rec, seed)
     if logger is not None:
         res.table = logger.to_table()
+    if view is not None:
+        view.end(res.to_json())
     return res
 
 
@@ -302,9 +310,11 @@ def open_loop_pour(
     grasp_offset_extra_m: float = 0.0,
     perturb_grasp: bool = True,
     record: bool = True,
+    view: Any = None,
 ) -> PourResult:
     """Tilt the wrist at a constant speed until ``max_tilt_deg`` (or until ``pour_ml`` has left the
-    source, by the simulator's truth), return upright with a trapezoid, put the container back."""
+    source, by the simulator's truth), return upright with a trapezoid, put the container back.
+    A ``view`` (:class:`~pourfeel.live.PourView`) is fed every tick; it only reads."""
     if (max_tilt_deg is None) == (pour_ml is None):
         max_tilt_deg = 90.0 if pour_ml is None else None
     if max_tilt_deg is not None and not 0.0 < max_tilt_deg <= 150.0:
@@ -322,10 +332,14 @@ def open_loop_pour(
     rec = _Recorder(cell, source_ml) if record else None
     omega = math.radians(tilt_speed_dps)
     t_start = cell.t
+    if view is not None:
+        view.begin(cell=cell, source_ml=source_ml, feedback="open loop")
     for _ in range(int(1.0 / cell.dt)):  # hold still 1 s (a baseline for the plots)
         snap = cell.tick()
         if rec:
             rec(snap)
+        if view is not None:
+            view.tick(snap, state=0, command=0.0)
     limit = math.radians(max_tilt_deg) if max_tilt_deg is not None else math.radians(150.0)
     outcome = "max_tilt_reached" if max_tilt_deg is not None else "source_empty"
     n_max = int((limit / omega + 5.0) / cell.dt)
@@ -339,6 +353,8 @@ def open_loop_pour(
         snap = cell.tick()
         if rec:
             rec(snap, 1)
+        if view is not None:
+            view.tick(snap, state=1, command=omega)
     # trapezoidal return upright, with the closed-loop controller's return settings
     from pourfeel.control.profiles import Trapezoid
 
@@ -347,10 +363,13 @@ def open_loop_pour(
     t0 = cell.t
     for _ in range(int((ret.duration + 2.0) / cell.dt)):
         x, v = ret.sample(cell.t - t0 + cell.dt)
-        cell.command_wrist_velocity(v + rp.return_gain * (x - cell.tilt))
+        cmd = v + rp.return_gain * (x - cell.tilt)
+        cell.command_wrist_velocity(cmd)
         snap = cell.tick()
         if rec:
             rec(snap, 3)
+        if view is not None:
+            view.tick(snap, state=3, command=cmd)
         if cell.t - t0 > ret.duration and abs(cell.tilt) < math.radians(0.5):
             break
     cell.command_wrist_velocity(0.0)
@@ -358,7 +377,12 @@ def open_loop_pour(
         snap = cell.tick()
         if rec:
             rec(snap, 4)
-    return _finish(cell, source_ml, None, outcome, "open-loop", "", cell.t - t_start, wall0, rec, seed)
+        if view is not None:
+            view.tick(snap, state=4, command=0.0)
+    res = _finish(cell, source_ml, None, outcome, "open-loop", "", cell.t - t_start, wall0, rec, seed)
+    if view is not None:
+        view.end(res.to_json())
+    return res
 
 
 def load_models_dir(path: str | Path | None) -> Mapping[str, Any] | None:
