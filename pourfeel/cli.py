@@ -118,6 +118,10 @@ err = Console(stderr=True, soft_wrap=True, highlight=False)  # soft wrap: an err
 WorldOpt = Annotated[Path | None, typer.Option("--world", help="TOML file overriding world parameters.")]
 ArmOpt = Annotated[str | None, typer.Option("--arm", help="Robot arm of the cell: gen3 | fr3 (overrides the world file's [arm] name; default gen3).")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")]
+_RERUN_HELP = ("Live view in Rerun (the rerun extra): 'viewer' starts the Rerun viewer (or uses the one "
+               "running), rerun+http://HOST:PORT/proxy streams to a running viewer, ")
+RerunOpt = Annotated[str | None, typer.Option("--rerun", metavar="viewer|URL|FILE.rrd", help=_RERUN_HELP + "FILE.rrd records the pour (open it with `rerun FILE.rrd`).")]
+RerunManyOpt = Annotated[str | None, typer.Option("--rerun", metavar="viewer|URL|FOLDER", help=_RERUN_HELP + "a FOLDER records one .rrd per pour (simulated pours only).")]
 
 
 def _fail(exc: Exception | str, as_json: bool = False, *, code: int = EXIT_BAD_INPUT, result: Any = None) -> NoReturn:
@@ -223,6 +227,16 @@ def _world(path: Path | None, arm: str | None = None):
         raise PourfeelError(f"--world {path}: cannot read it ({exc.strerror or exc})") from None
 
 
+def _live(value: str | None, *, many: bool):
+    """``--rerun``'s target, checked before any work (rerun-sdk installed, the output place, a
+    viewer's address answering); None without the option. Its viewer starts with ``.start()``."""
+    if value is None:
+        return None
+    from pourfeel.live import check_target
+
+    return check_target(value, many=many)
+
+
 def _location(value: str | None, xy: list[float] | None):
     if xy:
         if len(xy) != 2:
@@ -256,6 +270,7 @@ def pour(
     robot: Annotated[str | None, typer.Option("--robot", help="Pour on a real arm instead of the simulated cell: franka:HOST (an FR3 through franky-control, or `pourfeel serve franka`'s address) or kortex:HOST (a Kinova Gen3 through Kinova's kortex_api wheel; login from KORTEX_USER / KORTEX_PASSWORD or a prompt). Feedback analytical-fz or proprioceptive.")] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="With --robot: print the planned waypoints and limits, move nothing.")] = False,
     plot: Annotated[Path | None, typer.Option(help="Write a plot of the pour's signals to this file (.png, .pdf or .svg; folders created).")] = None,
+    rerun: RerunOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """One pour in the simulated cell (closed loop by default; --open-loop for a constant tilt).
@@ -279,11 +294,14 @@ def pour(
                             speed_mlps=speed_mlps, feedback=feedback, models=models, kp=kp, ki=ki, kd=kd,
                             seed=seed, tilt_speed_dps=tilt_speed_dps, max_tilt_deg=max_tilt_deg,
                             pour_ml=pour_ml, receiver_xy=receiver_xy)
+        if dry_run and rerun is not None:
+            raise _contradiction("--dry-run", "--rerun", "a dry run pours nothing to show")
+        live = _live(rerun, many=False)
         if robot is not None or dry_run:
             return _robot_pour(robot, dry_run, world=world, source_ml=source_ml, target_ml=target_ml,
                                speed_mlps=speed_mlps, feedback=feedback, models=models,
                                location=_location(location, receiver_xy), grasp=grasp, open_loop=open_loop,
-                               plot=plot, as_json=as_json)
+                               plot=plot, as_json=as_json, live=live)
         if plot is not None:
             from pourfeel.evaluation.figures import PLOT_SUFFIXES
             from pourfeel.outputs import check_output_file
@@ -292,13 +310,20 @@ def pour(
         w = _world(world, arm)
         _check_source_fits(w, source_ml)
         loc = _location(location, receiver_xy)
-        if open_loop:
-            res = open_loop_pour(w, source_ml=source_ml, tilt_speed_dps=tilt_speed_dps, max_tilt_deg=max_tilt_deg,
-                                 pour_ml=pour_ml, location=loc, grasp=grasp, seed=seed, record=plot is not None)
-        else:
-            res = closed_loop_pour(w, source_ml=source_ml, target_ml=target_ml, speed_mlps=speed_mlps,
-                                   feedback=feedback, models=load_models_dir(models), location=loc, grasp=grasp,
-                                   seed=seed, kp=kp, ki=ki, kd=kd, record=plot is not None)
+        from pourfeel.live import maybe_open
+
+        if live is not None:
+            live.start()
+        with maybe_open(live, f"pour ({'open loop' if open_loop else feedback})") as view:
+            if open_loop:
+                res = open_loop_pour(w, source_ml=source_ml, tilt_speed_dps=tilt_speed_dps,
+                                     max_tilt_deg=max_tilt_deg, pour_ml=pour_ml, location=loc, grasp=grasp,
+                                     seed=seed, record=plot is not None, view=view)
+            else:
+                res = closed_loop_pour(w, source_ml=source_ml, target_ml=target_ml, speed_mlps=speed_mlps,
+                                       feedback=feedback, models=load_models_dir(models), location=loc,
+                                       grasp=grasp, seed=seed, kp=kp, ki=ki, kd=kd, record=plot is not None,
+                                       view=view)
     except PourfeelError as exc:
         _fail(exc, as_json)
     out = res.to_json()
@@ -320,6 +345,8 @@ def pour(
     _print_pour(out)
     if written is not None:
         console.print(f"plot written to {written}", markup=False, highlight=False)
+    if live is not None and live.file is not None:
+        console.print(f"Rerun recording written to {live.file}", markup=False, highlight=False)
 
 
 def _print_pour(out: dict[str, Any]) -> None:
@@ -470,6 +497,7 @@ def collect(
     arm: ArmOpt = None,
     robot: Annotated[str | None, typer.Option("--robot", help="Collect on a real arm: kortex:HOST (with --scale; the operator is prompted between trials).")] = None,
     scale: Annotated[str | None, typer.Option("--scale", help="The receiver's scale on hardware: ati:HOST[:PORT] (an ATI NetF/T or Axia over RDT).")] = None,
+    rerun: RerunManyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Collect the paper's training campaign: randomised F/T-fed pours logged at 100 Hz.
@@ -487,6 +515,9 @@ def collect(
         _workers("--workers", workers)
         check_output_dir(out, option="--out")
         params = CampaignParams(trials=trials, seed=seed)
+        if rerun is not None and robot is not None:
+            raise _contradiction("--rerun", "--robot", "collect streams simulated pours only")
+        live = _live(rerun, many=True)
         hw = _hardware_rig(robot, scale, "collect")
         if hw is not None:
             from pourfeel.hardware.trials import collect_hardware
@@ -495,7 +526,10 @@ def collect(
             report = collect_hardware(out, params, robot_factory=factory, scale=sc, world=_world(world, "gen3"),
                                       operator=operator, progress=False)
         else:
-            report = run(out, params, _world(world, arm), workers=workers, progress=not as_json)
+            w = _world(world, arm)
+            if live is not None:
+                live.start()
+            report = run(out, params, w, workers=workers, progress=not as_json, live=live)
     except CampaignInterrupted as exc:
         _fail(exc, as_json, code=130, result=exc.report.to_dict())
     except PourfeelError as exc:
@@ -600,6 +634,7 @@ def evaluate(
     arm: ArmOpt = None,
     robot: Annotated[str | None, typer.Option("--robot", help="Evaluate on a real arm: kortex:HOST (with --scale; each pour weighed by it, the operator prompted between trials).")] = None,
     scale: Annotated[str | None, typer.Option("--scale", help="The receiver's scale on hardware: ati:HOST[:PORT].")] = None,
+    rerun: RerunManyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Closed-loop pours of a protocol with every feedback source; Table I style results.
@@ -623,6 +658,9 @@ def evaluate(
             if s in feedbacks_for(w) or s not in ("tactile", "multimodal"):
                 continue
             check_feedback_for_arm(s, w)
+        if rerun is not None and robot is not None:
+            raise _contradiction("--rerun", "--robot", "evaluate streams simulated pours only")
+        live = _live(rerun, many=True)
         hw = _hardware_rig(robot, scale, "evaluate")
         if hw is not None:
             result = _evaluate_on_hardware(hw, ctx, models, protocol, out, srcs, seed, _world(world, "gen3"),
@@ -630,7 +668,8 @@ def evaluate(
         else:
             result = run_evaluate(models, protocol, out, srcs,
                                   seed, workers, w, progress=not as_json,
-                                  console=console if not as_json else None, sources_given=_given(ctx, "sources"))
+                                  console=console if not as_json else None, sources_given=_given(ctx, "sources"),
+                                  live=live)
     except ResultsNotWritten as exc:  # the pours ran; the message says where their metrics are
         _fail(exc, as_json, code=EXIT_FAILED)
     except PourfeelError as exc:
@@ -781,8 +820,9 @@ def _driver_output_to_stderr():
 
 def _robot_pour(robot: str | None, dry_run: bool, *, world: Path | None, source_ml: float, target_ml: float | None,
                 speed_mlps: float, feedback: str, models: Path | None, location: Any, grasp: str,
-                open_loop: bool, plot: Path | None, as_json: bool) -> None:
-    """``pourfeel pour --robot KIND:HOST [--dry-run]``: the closed loop on a real arm."""
+                open_loop: bool, plot: Path | None, as_json: bool, live: Any = None) -> None:
+    """``pourfeel pour --robot KIND:HOST [--dry-run]``: the closed loop on a real arm (with
+    ``live``, its time series streamed to Rerun)."""
     from pourfeel.pour import load_models_dir
     from pourfeel.robot.hardware import parse_robot_spec
     from pourfeel.robot.session import hardware_pour, plan_pour
@@ -822,11 +862,17 @@ def _robot_pour(robot: str | None, dry_run: bool, *, world: Path | None, source_
         else:
             console.print(out)
         return
-    with _driver_output_to_stderr():
+    from pourfeel.live import maybe_open
+
+    if live is not None:
+        live.start()
+    with _driver_output_to_stderr(), maybe_open(live, f"pour on {robot} ({feedback})") as view:
         res = hardware_pour(driver if driver is not None else FrankaRobot(spec.host), w, source_ml=source_ml,
                             target_ml=target_ml,
                             speed_mlps=speed_mlps, feedback=feedback, models=mdl, location=location, grasp=grasp,
-                            robot_name=robot)
+                            robot_name=robot, view=view)
+        if view is not None:
+            view.end(res.to_json())
     out = res.to_json()
     warnings = sorted(getattr(driver, "warnings", ()) or ())
     if warnings:  # the arm's warning banks: not a stop, but the user must see them

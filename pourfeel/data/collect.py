@@ -7,6 +7,7 @@ trained location; it samples P and D gains, the pour speed, the source volume an
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from collections.abc import Mapping
 from pathlib import Path
@@ -22,13 +23,20 @@ from pourfeel.sim.world import WorldConfig
 from pourfeel.units import newton_to_ml
 
 
-def run_logged_trial(spec: TrialSpec, world: WorldConfig | None = None) -> tuple[pa.Table, Mapping[str, Any]]:
-    """Run one campaign trial and return its logged table and its results (plain JSON)."""
-    res = closed_loop_pour(
-        world or WorldConfig(), source_ml=spec.source_ml, target_ml=spec.target_ml,
-        speed_mlps=newton_to_ml(spec.speed_nps), feedback="ft", seed=spec.sim_seed,
-        kp=spec.p_gain, kd=spec.d_gain, ki=0.0, log=True,
-    )
+def run_logged_trial(spec: TrialSpec, world: WorldConfig | None = None,
+                     live: Any = None) -> tuple[pa.Table, Mapping[str, Any]]:
+    """Run one campaign trial and return its logged table and its results (plain JSON).
+
+    ``live``: a :class:`~pourfeel.live.LiveTarget`; the trial's pour is streamed there (its own
+    recording, ``trial_<index>.rrd`` in a folder)."""
+    opened = (live.open(f"collect trial {spec.index}", f"trial_{spec.index:05d}") if live is not None
+              else contextlib.nullcontext(None))
+    with opened as view:
+        res = closed_loop_pour(
+            world or WorldConfig(), source_ml=spec.source_ml, target_ml=spec.target_ml,
+            speed_mlps=newton_to_ml(spec.speed_nps), feedback="ft", seed=spec.sim_seed,
+            kp=spec.p_gain, kd=spec.d_gain, ki=0.0, log=True, view=view,
+        )
     table = res.table
     gt = ground_truth_error(table)
     out = res.to_json()
@@ -39,9 +47,10 @@ def run_logged_trial(spec: TrialSpec, world: WorldConfig | None = None) -> tuple
 
 
 def collect(out_dir: str | Path, params: CampaignParams, world: WorldConfig | None = None,
-            workers: int | None = None, progress: bool = True) -> CampaignReport:
-    """Collect (or resume) the campaign into ``out_dir``."""
+            workers: int | None = None, progress: bool = True, live: Any = None) -> CampaignReport:
+    """Collect (or resume) the campaign into ``out_dir``; with ``live`` (a
+    :class:`~pourfeel.live.LiveTarget`) every trial's pour is streamed there as well."""
     world = world or WorldConfig()
-    fn = functools.partial(run_logged_trial, world=world)
+    fn = functools.partial(run_logged_trial, world=world, live=live)
     return run_campaign(out_dir, params, fn, workers=workers, progress=progress,
                         world_config_json=flatten(world))

@@ -76,12 +76,13 @@ def _write_outputs(out: Path, metrics: dict[str, Any], result: Any) -> list[Path
 
 def run_evaluate(models_dir: Path | None, protocol: str | Protocol, out: Path | None, sources: Sequence[str],
                  seed: int, workers: int, world: WorldConfig, progress: bool = True, console: Any = None,
-                 *, sources_given: bool = True) -> dict[str, Any]:
+                 *, sources_given: bool = True, live: Any = None) -> dict[str, Any]:
     """Evaluate, print Table I (when ``console`` is given), write ``metrics.json``, ``table1.md``
     and a per-trial error chart under ``out``; return the metrics.
 
     ``sources_given``: the user named ``sources`` (a learned one without its model is then an
-    error rather than a skip).
+    error rather than a skip). ``live``: a :class:`~pourfeel.live.LiveTarget` every pour is
+    streamed to (its viewer started here, after the checks, before the first pour).
 
     Raises:
         OutputError: ``out`` cannot take the files (before any pour).
@@ -96,7 +97,10 @@ def run_evaluate(models_dir: Path | None, protocol: str | Protocol, out: Path | 
     proto = protocol if isinstance(protocol, Protocol) else load_protocol(protocol, LOCATION_NAMES, GRASP_NAMES)
     models = load_models_dir(models_dir) if models_dir is not None else None
     srcs = plan_sources(srcs, models, sources_given)
-    result = evaluate(models, proto, world, sources=srcs, seed=seed, progress=progress, workers=workers)
+    if live is not None:
+        live.start()
+    result = evaluate(models, proto, world, sources=srcs, seed=seed, progress=progress, workers=workers,
+                      live=live)
     metrics = result.to_json()
     if console is not None:
         print_evaluation(result, console=console)

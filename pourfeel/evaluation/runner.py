@@ -14,7 +14,9 @@ results do not depend on the worker count (wall times aside).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 import math
 import multiprocessing
 import os
@@ -297,17 +299,21 @@ def trial_location(trial: ProtocolTrial) -> str | tuple[float, float]:
 
 
 def run_trial(trial: ProtocolTrial, index: int, source: str, world: WorldConfig,
-              models: Mapping[str, Any] | None, seed: int) -> TrialOutcome:
+              models: Mapping[str, Any] | None, seed: int, live: Any = None) -> TrialOutcome:
     """One closed-loop pour of ``trial`` fed by ``source``; a refused or failing pour is recorded
-    (error_ml None, outcome ``"error"``) rather than raised, so one bad trial keeps the table."""
+    (error_ml None, outcome ``"error"``) rather than raised, so one bad trial keeps the table.
+    ``live``: a :class:`~pourfeel.live.LiveTarget` the pour is streamed to (its own recording)."""
     t0 = time.perf_counter()
     s = trial_seed(seed, index)
+    opened = (live.open(f"{trial.name} ({source})", f"{index:03d}_{trial.name}_{source}") if live is not None
+              else contextlib.nullcontext(None))
     try:
-        res = closed_loop_pour(
-            world, source_ml=trial.source_ml, target_ml=trial.target_ml, speed_mlps=trial.speed_mlps,
-            feedback=source, models=dict(models) if models else None, location=trial_location(trial),
-            grasp=trial_grasp(trial, world), seed=s,
-        )
+        with opened as view:
+            res = closed_loop_pour(
+                world, source_ml=trial.source_ml, target_ml=trial.target_ml, speed_mlps=trial.speed_mlps,
+                feedback=source, models=dict(models) if models else None, location=trial_location(trial),
+                grasp=trial_grasp(trial, world), seed=s, view=view,
+            )
     except PourfeelError as exc:
         return TrialOutcome(trial.name, index, None, False, "error", 0.0, None, trial.target_ml,
                             trial.source_ml, None, time.perf_counter() - t0, s,
@@ -324,12 +330,12 @@ def run_trial(trial: ProtocolTrial, index: int, source: str, world: WorldConfig,
 _W: dict[str, Any] = {}
 
 
-def _init_worker(world: WorldConfig, models: Mapping[str, Any] | None, seed: int) -> None:
-    _W.update(world=world, models=models, seed=seed)
+def _init_worker(world: WorldConfig, models: Mapping[str, Any] | None, seed: int, live: Any = None) -> None:
+    _W.update(world=world, models=models, seed=seed, live=live)
 
 
 def _pool_task(trial: ProtocolTrial, index: int, source: str) -> tuple[str, TrialOutcome]:
-    return source, run_trial(trial, index, source, _W["world"], _W["models"], _W["seed"])
+    return source, run_trial(trial, index, source, _W["world"], _W["models"], _W["seed"], _W.get("live"))
 
 
 def _check_sources(sources: Sequence[str]) -> tuple[str, ...]:
@@ -355,6 +361,7 @@ def evaluate(
     progress: bool = True,
     workers: int = 1,
     trial_runner: Any = None,
+    live: Any = None,
 ) -> EvaluationResult:
     """Pour every trial of ``protocol`` with every feedback source in ``sources``.
 
@@ -372,6 +379,8 @@ def evaluate(
         trial_runner: replaces :func:`run_trial` (same arguments, returns a
             :class:`TrialOutcome`), e.g. a pour on a real arm weighed by a scale
             (:mod:`pourfeel.hardware.trials`); it runs in this process, one pour at a time.
+        live: a :class:`~pourfeel.live.LiveTarget`: every simulated pour is streamed there too,
+            each in its own recording (from the worker process that pours it).
 
     Returns:
         An :class:`EvaluationResult`; ``.to_json()`` is the ``metrics.json`` layout.
@@ -398,7 +407,7 @@ def evaluate(
     results: dict[str, dict[int, TrialOutcome]] = {s: {} for s in run_srcs}
     t0 = time.perf_counter()
     n_workers = 1 if trial_runner is not None else max(1, min(workers, len(tasks)))
-    one = trial_runner or run_trial
+    one = trial_runner or (functools.partial(run_trial, live=live) if live is not None else run_trial)
     prog = task_id = None
     if progress and tasks:
         from rich.progress import (
@@ -423,7 +432,7 @@ def evaluate(
             # spawn: safe next to threads (Rich's refresh thread, BLAS pools) that fork can deadlock on
             ctx = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_init_worker,
-                                     initargs=(world, used, seed)) as pool:
+                                     initargs=(world, used, seed, live)) as pool:
                 futs = [pool.submit(_pool_task, t, i, s) for t, i, s in tasks]
                 for f in as_completed(futs):
                     s, out = f.result()

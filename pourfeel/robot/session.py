@@ -276,11 +276,14 @@ def _make_safe(robot: HardwareRobot, q_upright7: float, speed: float) -> tuple[s
 def hardware_pour(robot: HardwareRobot, world: WorldConfig, *, source_ml: float, target_ml: float,
                   speed_mlps: float, feedback: str, models: dict | None = None, location: Any = "trained",
                   grasp: Any = "trained", controller: ControllerParams | None = None,
-                  params: SessionParams | None = None, robot_name: str = "") -> HardwarePourResult:
+                  params: SessionParams | None = None, robot_name: str = "", view: Any = None,
+                  ) -> HardwarePourResult:
     """One closed-loop pour on ``robot`` (connected here, closed at the end).
 
     Raises only for what is refused before anything moves (``PourfeelError``); every fault after
     the connection becomes the result's ``outcome`` with the robot left upright or stopped.
+    A ``view`` (:class:`~pourfeel.live.PourView`) is fed every control tick of the pour (its time
+    series; no 3D cell on hardware); it only reads, and the caller ends it with the result.
     """
     from pourfeel.pour import make_feedback
 
@@ -304,6 +307,8 @@ def hardware_pour(robot: HardwareRobot, world: WorldConfig, *, source_ml: float,
             seen["onset"] = c.onset_tilt
         if c.done_t == c.done_t:
             seen["t_done"] = c.done_t
+        if view is not None:
+            view.controller_tick(snap, reading, c)
 
     def result(outcome: str, safe: str, detail: str, timed: _Timed | None = None) -> HardwarePourResult:
         est = seen["stop_n"] if seen["stop_n"] is not None else None
@@ -352,6 +357,8 @@ def hardware_pour(robot: HardwareRobot, world: WorldConfig, *, source_ml: float,
                 fb.update(timed.read())
                 robot.command_wrist_velocity(0.0)
                 robot.tick()
+            if view is not None:
+                view.begin(target_ml=target_ml, source_ml=source_ml, feedback=feedback, robot=robot_name)
             trace = run_pour(timed, ctl, fb, ml_to_newton(target_ml), pour_rate_nps=ml_to_newton(speed_mlps),
                              source_n=ml_to_newton(source_ml), baseline_s=1.0, pre_tilt_s=2.0, callback=on_tick)
         except PourRefused as exc:
