@@ -114,6 +114,8 @@ class LiveTarget:
         ``<stem>.rrd``. Closed (and a file completed) on leaving, also when the pour raised."""
         rr = import_rerun()
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
+        rec.set_log_time_enabled(False)  # one timeline: the robot's clock
+        rec.set_log_tick_enabled(False)
         blueprint = default_blueprint()
         final = tmp = None
         if self.url is not None:
@@ -434,16 +436,18 @@ class _Scene:
         self.moving = {k: np.array(v) for (mv, k), v in groups.items() if mv}
         for (mv, kind), gs in groups.items():
             g = np.array(gs)
-            pos, quat = self._pose(kind, g)
-            rec.log(f"cell/{'arm' if mv else 'fixed'}/{kind}", self._full(kind, g, pos, quat), static=not mv)
+            # static data shadows temporal data of the same component: the moving shapes' static
+            # part is their sizes and colours only, their poses come with every frame
+            pos, quat = (None, None) if mv else self._pose(kind, g)
+            rec.log(f"cell/{'arm' if mv else 'fixed'}/{kind}", self._full(kind, g, pos, quat), static=True)
         self._cup_site = m.site("cup_frame").id
         self._container = cell.container
         rc = cell.cell.receiver
         self._recv = np.array([*cell.location_xy, float(cell.cell.receiver_bottom_z)])
         self._recv_r = float(rc.inner_radius)
-        rec.log("cell/water", rr.Cylinders3D(lengths=[0.0, 0.0],
-                                             radii=[float(cell.container.params.inner_radius_m), self._recv_r],
-                                             colors=[_WATER, _WATER], fill_mode="solid"), static=True)
+        rec.log("cell/water", rr.Cylinders3D.from_fields(
+            radii=[float(cell.container.params.inner_radius_m), self._recv_r], colors=[_WATER, _WATER],
+            fill_mode="solid"), static=True)
 
     def _quats(self, xmat: np.ndarray) -> np.ndarray:
         """Rotation matrices (n, 9) -> Rerun quaternions (n, 4), x y z w."""
@@ -466,20 +470,23 @@ class _Scene:
             pos = pos + np.einsum("nij,nj->ni", rot, m.geom_aabb[g, :3])
         return pos, self._quats(xmat)
 
-    def _full(self, kind: str, g: np.ndarray, pos: np.ndarray, quat: np.ndarray) -> Any:
+    def _full(self, kind: str, g: np.ndarray, pos: np.ndarray | None, quat: np.ndarray | None) -> Any:
+        """The shapes' sizes and colours, and with ``pos`` their poses."""
         rr, m = self.rr, self.m
         size, colors = m.geom_size[g], self._colors[g]
         if kind == "capsules":
-            return rr.Capsules3D(lengths=2 * size[:, 1], radii=size[:, 0], translations=pos, quaternions=quat,
-                                 colors=colors, fill_mode="solid")
+            return rr.Capsules3D.from_fields(lengths=2 * size[:, 1], radii=size[:, 0], translations=pos,
+                                             quaternions=quat, colors=colors, fill_mode="solid")
         if kind == "cylinders":
-            return rr.Cylinders3D(lengths=2 * size[:, 1], radii=size[:, 0], centers=pos, quaternions=quat,
-                                  colors=colors, fill_mode="solid")
+            return rr.Cylinders3D.from_fields(lengths=2 * size[:, 1], radii=size[:, 0], centers=pos,
+                                              quaternions=quat, colors=colors, fill_mode="solid")
         if kind == "boxes":
             half = np.where((m.geom_type[g] == _MJ_MESH)[:, None], m.geom_aabb[g, 3:], size)
-            return rr.Boxes3D(half_sizes=half, centers=pos, quaternions=quat, colors=colors, fill_mode="solid")
+            return rr.Boxes3D.from_fields(half_sizes=half, centers=pos, quaternions=quat, colors=colors,
+                                          fill_mode="solid")
         half = np.where((m.geom_type[g] == _MJ_SPHERE)[:, None], size[:, :1].repeat(3, 1), size)
-        return rr.Ellipsoids3D(half_sizes=half, centers=pos, quaternions=quat, colors=colors, fill_mode="solid")
+        return rr.Ellipsoids3D.from_fields(half_sizes=half, centers=pos, quaternions=quat, colors=colors,
+                                           fill_mode="solid")
 
     def poses(self) -> tuple[np.ndarray, ...]:
         """This instant: each moving shape's positions and rotations, the water's two columns
