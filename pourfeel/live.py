@@ -22,9 +22,9 @@ What one recording holds, on the ``robot_time`` timeline (the robot's clock, sec
   their volume) at :data:`FRAME_HZ`, and ``/levels``: the water in the source, in the receiver
   and spilled [ml].
 
-Rows are buffered and sent every :data:`FLUSH_TICKS` ticks, one Rerun call per entity (a call
-costs the same for one row or a hundred), so the per-tick cost stays small
-(``benchmarks/bench_rerun.py`` measures it).
+Rows are buffered and sent every :data:`FLUSH_S` of wall-clock time, one chunk per entity and one
+Rerun call for all (building a chunk costs about the same for one row or hundreds), so the
+per-tick cost stays small (``benchmarks/bench_rerun.py`` measures it).
 
 rerun-sdk is an optional extra, imported only here and only when ``--rerun`` is given.
 """
@@ -36,6 +36,7 @@ import math
 import os
 import re
 import socket
+import time
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -57,8 +58,12 @@ VIEWER = "viewer"
 """``--rerun viewer``: start a local Rerun viewer (or use the one already on its port)."""
 VIEWER_PORT = 9876
 """Rerun's default gRPC port; ``--rerun viewer`` streams to ``rerun+http://127.0.0.1:9876/proxy``."""
-FLUSH_TICKS = 25
-"""Ticks buffered before they are sent (0.25 s at 100 Hz: the viewer lags the pour by at most that)."""
+FLUSH_S = 0.1
+"""Rows are buffered and sent every this many seconds of wall-clock time: a viewer lags the pour by
+at most that (10 ticks on a real arm; a simulated pour runs many times faster than real time,
+so each send carries hundreds of ticks)."""
+FLUSH_MAX_TICKS = 500
+"""... and at the latest after this many ticks."""
 FRAME_TICKS = 4
 """A 3D frame every this many ticks (25 Hz at the 100 Hz control rate)."""
 FRAME_HZ = 25
@@ -243,11 +248,12 @@ class PourView:
     :meth:`controller_tick`, the shape of :data:`~pourfeel.control.controller.TickCallback`)
     every control tick, then :meth:`end` with the result."""
 
-    def __init__(self, rec: Any, *, flush_ticks: int = FLUSH_TICKS, frame_ticks: int = FRAME_TICKS):
+    def __init__(self, rec: Any, *, flush_s: float = FLUSH_S, frame_ticks: int = FRAME_TICKS):
         self.rr = import_rerun()
         self.rec = rec
-        self.flush_ticks = int(flush_ticks)
+        self.flush_s = float(flush_s)
         self.frame_ticks = int(frame_ticks)
+        self._next_flush = time.monotonic() + self.flush_s
         self.ticks = 0
         """Ticks fed so far."""
         self.frames = 0
@@ -299,7 +305,7 @@ class PourView:
     def tick(self, snap: Any, *, estimate_n: float = math.nan, reference_n: float = math.nan,
              state: int = 0, command: float = math.nan, controller: Any = None) -> None:
         """One control tick: buffer its row, every :attr:`frame_ticks` the cell's poses; every
-        :attr:`flush_ticks` send the buffer."""
+        :attr:`flush_s` of wall time (or :data:`FLUSH_MAX_TICKS` ticks) send the buffer."""
         t = float(snap.t)
         if state != self._state:
             self._event(t, state, controller)
@@ -322,7 +328,7 @@ class PourView:
             self._frames.append(self._scene.poses())
             self.frames += 1
         self.ticks += 1
-        if len(self._t) >= self.flush_ticks:
+        if len(self._t) >= FLUSH_MAX_TICKS or time.monotonic() >= self._next_flush:
             self.flush()
 
     def _event(self, t: float, state: int, controller: Any) -> None:
@@ -345,6 +351,7 @@ class PourView:
         """Send the buffered rows: one chunk per entity (a series' NaN rows left out), all in one
         Rerun call."""
         rr = self.rr
+        self._next_flush = time.monotonic() + self.flush_s
         if self._t:
             t = np.asarray(self._t)
             rows = np.asarray(self._rows)
@@ -424,7 +431,6 @@ class _Scene:
         self.rr, self.rec, self.cell, self.mujoco = rr, rec, cell, mujoco
         m, d = cell.model, cell.data
         self.m, self.d = m, d
-        self._q = np.empty(4)
         groups: dict[tuple[bool, str], list[int]] = {}
         for g in range(m.ngeom):
             kind = _SHAPE.get(int(m.geom_type[g]))
@@ -434,6 +440,15 @@ class _Scene:
             groups.setdefault((moving, kind), []).append(g)
         self._colors = np.clip(np.round(m.geom_rgba * 255), 0, 255).astype(np.uint8)
         self.moving = {k: np.array(v) for (mv, k), v in groups.items() if mv}
+        # the moving geoms in one index (one copy per frame), each shape a slice of it
+        self._all = np.concatenate(list(self.moving.values())) if self.moving else np.zeros(0, int)
+        self._slices: dict[str, slice] = {}
+        k = 0
+        for kind, g in self.moving.items():
+            self._slices[kind] = slice(k, k + len(g))
+            k += len(g)
+        self._all_local = (np.concatenate([self._local(kind, g) for kind, g in self.moving.items()])
+                           if self.moving else np.zeros((0, 3)))
         for (mv, kind), gs in groups.items():
             g = np.array(gs)
             # static data shadows temporal data of the same component: the moving shapes' static
@@ -449,26 +464,48 @@ class _Scene:
             radii=[float(cell.container.params.inner_radius_m), self._recv_r], colors=[_WATER, _WATER],
             fill_mode="solid"), static=True)
 
-    def _quats(self, xmat: np.ndarray) -> np.ndarray:
-        """Rotation matrices (n, 9) -> Rerun quaternions (n, 4), x y z w."""
-        out = np.empty((len(xmat), 4))
-        q = self._q
-        for i in range(len(xmat)):
-            self.mujoco.mju_mat2Quat(q, xmat[i])
-            out[i] = (q[1], q[2], q[3], q[0])
+    @staticmethod
+    def _quats(xmat: np.ndarray) -> np.ndarray:
+        """Rotation matrices (n, 9), row-major -> Rerun quaternions (n, 4), x y z w: each component
+        from the diagonal, its sign from the off-diagonal pair; near a half turn (w ~ 0, where
+        those signs vanish) MuJoCo's own conversion."""
+        m = xmat.reshape(-1, 9)
+        m00, m11, m22 = m[:, 0], m[:, 4], m[:, 8]
+        q = 0.5 * np.sqrt(np.maximum(0.0, np.stack([1 + m00 - m11 - m22, 1 - m00 + m11 - m22,
+                                                     1 - m00 - m11 + m22, 1 + m00 + m11 + m22], axis=1)))
+        q[:, 0] = np.copysign(q[:, 0], m[:, 7] - m[:, 5])
+        q[:, 1] = np.copysign(q[:, 1], m[:, 2] - m[:, 6])
+        q[:, 2] = np.copysign(q[:, 2], m[:, 3] - m[:, 1])
+        for i in np.flatnonzero(q[:, 3] < 0.1):
+            import mujoco
+
+            wxyz = np.empty(4)
+            mujoco.mju_mat2Quat(wxyz, np.ascontiguousarray(m[i], dtype=float))
+            q[i] = (*wxyz[1:], wxyz[0])
+        return q
+
+    def _local(self, kind: str, g: np.ndarray) -> np.ndarray:
+        """Where Rerun's shape sits in each geom's frame (n, 3): a capsule starts at one end, a
+        mesh's box is centred on its bounding box; the rest on the geom's origin."""
+        m = self.m
+        out = np.zeros((len(g), 3))
+        if kind == "capsules":  # Rerun's capsule runs from its translation along +z
+            out[:, 2] = -m.geom_size[g, 1]
+        elif kind == "boxes":
+            out[:] = np.where((m.geom_type[g] == _MJ_MESH)[:, None], m.geom_aabb[g, :3], 0.0)
         return out
 
-    def _pose(self, kind: str, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Where Rerun places each geom of ``g``: its centre (a capsule: one end) and rotation."""
-        m, d = self.m, self.d
-        xmat = d.geom_xmat[g]
-        pos = d.geom_xpos[g]
+    @classmethod
+    def _place(cls, xpos: np.ndarray, xmat: np.ndarray, local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World positions (..., 3) and rotations (..., 9) of geoms -> the shapes' positions (n, 3)
+        and quaternions (n, 4)."""
         rot = xmat.reshape(-1, 3, 3)
-        if kind == "capsules":  # Rerun's capsule runs from its translation along +z
-            pos = pos - rot[:, :, 2] * m.geom_size[g, 1:2]
-        elif kind == "boxes":  # a mesh: its bounding box's centre, off the geom's origin
-            pos = pos + np.einsum("nij,nj->ni", rot, m.geom_aabb[g, :3])
-        return pos, self._quats(xmat)
+        pos = xpos.reshape(-1, 3) + np.einsum("nij,nj->ni", rot, np.broadcast_to(local, xpos.shape).reshape(-1, 3))
+        return pos, cls._quats(rot.reshape(-1, 9))
+
+    def _pose(self, kind: str, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The shapes of geoms ``g`` now: positions and rotations."""
+        return self._place(self.d.geom_xpos[g], self.d.geom_xmat[g], self._local(kind, g))
 
     def _full(self, kind: str, g: np.ndarray, pos: np.ndarray | None, quat: np.ndarray | None) -> Any:
         """The shapes' sizes and colours, and with ``pos`` their poses."""
@@ -488,53 +525,42 @@ class _Scene:
         return rr.Ellipsoids3D.from_fields(half_sizes=half, centers=pos, quaternions=quat, colors=colors,
                                            fill_mode="solid")
 
-    def poses(self) -> tuple[np.ndarray, ...]:
-        """This instant: each moving shape's positions and rotations, the water's two columns
-        (lengths, centres, rotations) and the levels [ml] (source, receiver, spilled)."""
-        d, cell = self.d, self.cell
-        out: list[np.ndarray] = []
-        for kind, g in self.moving.items():
-            out.extend(self._pose(kind, g))
-        lq = cell.liquid
-        v_src, v_rec = float(lq.source_volume), float(lq.received_volume)
-        # the source's water as the column it would stand at upright, along the cup's axis
-        h_src = float(self._container.upright_fill_height(v_src)) if v_src > 0.0 else 0.0
-        h_rec = v_rec / (math.pi * self._recv_r ** 2)
-        site = d.site_xpos[self._cup_site]
-        xmat = d.site_xmat[self._cup_site]
-        axis = xmat.reshape(3, 3)[:, 2]
-        centres = np.array([site + axis * (0.5 * h_src), self._recv + (0.0, 0.0, 0.5 * h_rec)])
-        quats = np.vstack([self._quats(xmat[None]), ((0.0, 0.0, 0.0, 1.0),)])
-        out += [np.array([h_src, h_rec]), centres, quats,
-                np.array([v_src * 1e6, v_rec * 1e6, float(lq.spilled_volume) * 1e6])]
-        return tuple(out)
+    def poses(self) -> tuple[Any, ...]:
+        """This instant, raw (converted for Rerun when sent): the moving geoms' positions and
+        rotations, the cup's, and the water in the source, in the receiver and spilled [m^3]."""
+        d, lq = self.d, self.cell.liquid
+        c = self._cup_site
+        return (d.geom_xpos[self._all], d.geom_xmat[self._all], d.site_xpos[c].copy(), d.site_xmat[c].copy(),
+                float(lq.source_volume), float(lq.received_volume), float(lq.spilled_volume))
 
-    def send(self, view: PourView, t: np.ndarray, frames: list[tuple[np.ndarray, ...]]) -> None:
-        """Send buffered :meth:`poses` (taken at times ``t``): one call per entity."""
+    def send(self, view: PourView, t: np.ndarray, frames: list[tuple[Any, ...]]) -> None:
+        """Send buffered :meth:`poses` (taken at times ``t``): one chunk per entity."""
         rr = self.rr
         n = len(t)
-        k = 0
-        for kind, g in self.moving.items():
-            pos = np.concatenate([f[k] for f in frames])
-            quat = np.concatenate([f[k + 1] for f in frames])
-            k += 2
-            parts = [len(g)] * n
-            if kind == "capsules":
-                cols = rr.Capsules3D.columns(translations=pos, quaternions=quat)
-            elif kind == "cylinders":
-                cols = rr.Cylinders3D.columns(centers=pos, quaternions=quat)
-            elif kind == "boxes":
-                cols = rr.Boxes3D.columns(centers=pos, quaternions=quat)
-            else:
-                cols = rr.Ellipsoids3D.columns(centers=pos, quaternions=quat)
-            view._send(f"cell/arm/{kind}", t, cols.partition(parts))
-        lengths = np.concatenate([f[k] for f in frames])
-        centres = np.concatenate([f[k + 1] for f in frames])
-        quats = np.concatenate([f[k + 2] for f in frames])
-        view._send("cell/water", t, rr.Cylinders3D.columns(lengths=lengths, centers=centres,
-                                                           quaternions=quats).partition([2] * n))
-        levels = np.concatenate([f[k + 3] for f in frames])
-        view._send("levels", t, rr.Scalars.columns(scalars=levels).partition([3] * n))
+        xpos = np.stack([f[0] for f in frames])  # (frames, geoms, 3)
+        xmat = np.stack([f[1] for f in frames])
+        pos, quat = self._place(xpos, xmat, self._all_local)
+        pos, quat = pos.reshape(n, -1, 3), quat.reshape(n, -1, 4)
+        arch = {"capsules": (rr.Capsules3D, "translations"), "cylinders": (rr.Cylinders3D, "centers"),
+                "boxes": (rr.Boxes3D, "centers"), "ellipsoids": (rr.Ellipsoids3D, "centers")}
+        for kind, sl in self._slices.items():
+            cls, where = arch[kind]
+            cols = cls.columns(**{where: pos[:, sl].reshape(-1, 3)}, quaternions=quat[:, sl].reshape(-1, 4))
+            view._send(f"cell/arm/{kind}", t, cols.partition([sl.stop - sl.start] * n))
+        vol = np.array([f[4:7] for f in frames])  # source, receiver, spilled [m^3]
+        # the source's water as the column it would stand at upright, along the cup's axis
+        h_src = np.array([float(self._container.upright_fill_height(v)) if v > 0.0 else 0.0 for v in vol[:, 0]])
+        h_rec = vol[:, 1] / (math.pi * self._recv_r ** 2)
+        site = np.stack([f[2] for f in frames])
+        smat = np.stack([f[3] for f in frames])
+        axis = smat.reshape(n, 3, 3)[:, :, 2]
+        centres = np.stack([site + axis * (0.5 * h_src)[:, None],
+                            self._recv + np.outer(0.5 * h_rec, (0.0, 0.0, 1.0))], axis=1)
+        quats = np.stack([self._quats(smat), np.tile((0.0, 0.0, 0.0, 1.0), (n, 1))], axis=1)
+        view._send("cell/water", t, rr.Cylinders3D.columns(
+            lengths=np.stack([h_src, h_rec], axis=1).reshape(-1), centers=centres.reshape(-1, 3),
+            quaternions=quats.reshape(-1, 4)).partition([2] * n))
+        view._send("levels", t, rr.Scalars.columns(scalars=(vol * 1e6).reshape(-1)).partition([3] * n))
 
 
 __all__ = ["APPLICATION_ID", "CELL_ENTITIES", "ENTITIES", "RERUN_HINT", "TIMELINE", "VIEWER", "LiveTarget",

@@ -306,3 +306,24 @@ def test_without_rerun_sdk_the_option_is_one_line_and_nothing_runs(tmp_path, mon
     assert not (tmp_path / "ds").exists() and not (tmp_path / "p.rrd").exists()
     code, out = run("evaluate", "--sources", "ft", "--rerun", "viewer", "--json")
     assert code == 2 and json.loads(out[out.index("{"):])["error"] == hint
+
+
+@needs_rerun
+def test_rotations_become_the_quaternions_of_the_same_rotation():
+    import mujoco
+
+    from pourfeel.live import _Scene
+
+    rng = np.random.default_rng(0)
+    quats = [rng.normal(size=4) for _ in range(500)]
+    quats += [np.array(q, float) for q in ([0, 1, 1, 0], [0, 1, -1, 0], [0, 1, 2, -3], [1e-3, 1, -1, 1], [1, 0, 0, 0])]
+    mats = []
+    for q in quats:
+        m = np.empty(9)
+        mujoco.mju_quat2Mat(m, q / np.linalg.norm(q))
+        mats.append(m)
+    got = _Scene._quats(np.array(mats))  # x y z w
+    for m, q in zip(mats, got, strict=True):
+        back = np.empty(9)
+        mujoco.mju_quat2Mat(back, np.array([q[3], q[0], q[1], q[2]]))
+        np.testing.assert_allclose(back, m, atol=1e-9)
