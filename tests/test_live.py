@@ -327,3 +327,24 @@ def test_rotations_become_the_quaternions_of_the_same_rotation():
         back = np.empty(9)
         mujoco.mju_quat2Mat(back, np.array([q[3], q[0], q[1], q[2]]))
         np.testing.assert_allclose(back, m, atol=1e-9)
+
+
+@needs_rerun
+def test_a_hardware_pour_streams_its_time_series(tmp_path):
+    from pourfeel.live import LiveTarget
+    from pourfeel.sim.world import load_world
+    from tests.robot.test_session import CellArm, _pour
+
+    world = load_world(None, arm="fr3")
+    arm = CellArm(world)
+    path = tmp_path / "arm.rrd"
+    with LiveTarget(file=str(path)).open("arm pour") as view:
+        res = _pour(arm, world, view=view)
+        view.end(res.to_json())
+    assert res.outcome == "target_reached"
+    got = read_rrd(path)
+    n = view.ticks
+    assert n > 300 and rows(got["/wrist"]) == rows(got["/joint_torques"]) == n
+    assert rows(got["/poured/estimate"]) > 0 and rows(got["/poured/reference"]) > 0
+    # on hardware: no truth, no cell in 3D (the plate only where the snapshots carry one)
+    assert not [e for e in got if e.startswith(("/cell", "/levels", "/poured/truth"))]
