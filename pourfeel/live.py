@@ -67,6 +67,8 @@ FLUSH_MAX_TICKS = 500
 FRAME_TICKS = 4
 """A 3D frame every this many ticks (25 Hz at the 100 Hz control rate)."""
 FRAME_HZ = 25
+CLOSE_TIMEOUT_S = 10.0
+"""Longest wait [s] for a viewer to take a closing recording's last rows."""
 BASELINE_TICKS = 100
 """Ticks over which the plate's Fz is tared (the controller's 1 s baseline)."""
 
@@ -131,7 +133,7 @@ class LiveTarget:
             tmp = final.with_name(f".{final.name}.{os.getpid()}.part.rrd")
             rec.save(tmp, default_blueprint=blueprint)
         rec.send_recording_name(name)
-        view = PourView(rec)
+        view = PourView(rec, network=self.url is not None)
         ok = False
         try:
             yield view
@@ -248,9 +250,12 @@ class PourView:
     :meth:`controller_tick`, the shape of :data:`~pourfeel.control.controller.TickCallback`)
     every control tick, then :meth:`end` with the result."""
 
-    def __init__(self, rec: Any, *, flush_s: float = FLUSH_S, frame_ticks: int = FRAME_TICKS):
+    def __init__(self, rec: Any, *, flush_s: float = FLUSH_S, frame_ticks: int = FRAME_TICKS,
+                 network: bool = False):
         self.rr = import_rerun()
         self.rec = rec
+        self.network = network
+        """Streaming to a viewer: closing waits at most :data:`CLOSE_TIMEOUT_S` for it."""
         self.flush_s = float(flush_s)
         self.frame_ticks = int(frame_ticks)
         self._next_flush = time.monotonic() + self.flush_s
@@ -406,8 +411,14 @@ class PourView:
         try:
             self.flush()
         finally:
-            self.rec.flush()
-            self.rec.disconnect()
+            try:
+                # a viewer that went away must not hang the command: the pours' results matter more
+                self.rec.flush(timeout_sec=CLOSE_TIMEOUT_S if self.network else math.inf)
+            except Exception:  # noqa: BLE001 - rerun raises on the timeout
+                if not self.network:
+                    raise
+            finally:
+                self.rec.disconnect()
 
 
 # ------------------------------------------------------------------------------------ the cell
