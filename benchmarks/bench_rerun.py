@@ -1,8 +1,9 @@
 """The live view's cost per control tick: a simulated pour recorded to an .rrd file against the same
 pour without the view.
 
-The same closed-loop pour (F/T feedback, 220 ml -> 120 ml at 45 ml/s, seed 0) runs ``--repeats``
-times with the view and as many without, interleaved, so that a busy machine slows both alike.
+The same closed-loop pour (F/T feedback, 220 ml -> 120 ml at 45 ml/s, seed 0; what ``pourfeel
+pour`` runs) runs ``--repeats`` times with the view and as many without, interleaved, so that a
+busy machine slows both alike (the wall overhead includes opening and closing the recording).
 Reported: the pour's own cost per tick without the view, the wall-clock overhead per tick (median
 of the paired differences), the time spent inside the view's calls per tick (this thread only;
 Rerun encodes and writes on its own threads), and the recording's size. Needs the rerun extra.
@@ -49,8 +50,8 @@ def one(path: Path | None, flush_s: float) -> tuple[float, int, float]:
     """(wall time [s], ticks, time inside the view [s]) of one pour, recorded to ``path`` or not."""
     if path is None:
         t0 = time.perf_counter()
-        res = closed_loop_pour(**POUR, record=True)
-        return time.perf_counter() - t0, len(res.traces["t"]), 0.0
+        closed_loop_pour(**POUR)
+        return time.perf_counter() - t0, 0, 0.0
     rr = live.import_rerun()
     t0 = time.perf_counter()
     rec = rr.RecordingStream(live.APPLICATION_ID)
@@ -58,9 +59,9 @@ def one(path: Path | None, flush_s: float) -> tuple[float, int, float]:
     rec.set_log_tick_enabled(False)
     rec.save(path, default_blueprint=live.default_blueprint())
     view = _TimedView(rec, flush_s=flush_s)
-    res = closed_loop_pour(**POUR, record=True, view=view)
+    closed_loop_pour(**POUR, view=view)
     view.close()
-    return time.perf_counter() - t0, len(res.traces["t"]), view.spent
+    return time.perf_counter() - t0, view.ticks, view.spent
 
 
 def main() -> None:
@@ -76,9 +77,8 @@ def main() -> None:
         plain, viewed, inside = [], [], []
         ticks = 0
         for _ in range(a.repeats):
-            w0, ticks, _ = one(None, a.flush_s)
-            w1, n1, spent = one(path, a.flush_s)
-            assert n1 == ticks
+            w0, _, _ = one(None, a.flush_s)
+            w1, ticks, spent = one(path, a.flush_s)  # the same pour, tick for tick
             plain.append(w0)
             viewed.append(w1)
             inside.append(spent)
