@@ -1,0 +1,157 @@
+"""Beyond the paper's controller: accuracy and duration of the predictive stop and the fast approach.
+
+Modes:
+
+* default: each protocol poured with the paper's controller and with ``--stop``/``--approach``
+  (default predictive + fast), per source: Avg / RMSE / Std [ml], mean duration (tilt start to
+  upright) and its change, and any trial that did not end cleanly (spill, all poured, abort).
+* ``--sensitivity``: the predictive stop with the F/T plate on Table II for a range of the
+  controller's assumed discharge coefficient and lag factor (the world's own water keeps its
+  values): how much a mis-calibrated outflow model costs.
+* ``--weigh``: why the fast approach plans with the stated fill rather than a weighed one. At
+  the pour pose the held cup is weighed from the joint torques alone (``J^{+T}`` of the torques
+  less the nominal arm's gravity load, the cup and its water removed from the model): the error
+  against the true fill over simulated trials.
+
+Usage:
+  python benchmarks/bench_beyond.py [--protocols table2,novel-locations,novel-grasps,user]
+      [--sources ft,analytical-fz,proprioceptive] [--models DIR] [--workers 2] [--json]
+  python benchmarks/bench_beyond.py --sensitivity
+  python benchmarks/bench_beyond.py --weigh [--trials 12]
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import time
+
+import numpy as np
+
+
+def _row(res) -> tuple[float, float, float, float]:
+    d = [t.duration_s for t in res.trials if t.duration_s is not None]
+    return res.avg_ml, res.rmse_ml, res.std_ml, float(np.mean(d)) if d else math.nan
+
+
+def compare(protocols, sources, models_dir, workers, stop, approach) -> dict:
+    from pourfeel.control.controller import ControllerParams
+    from pourfeel.evaluation.runner import evaluate
+    from pourfeel.pour import load_models_dir
+
+    models = load_models_dir(models_dir) if models_dir else None
+    new = ControllerParams(stop=stop, approach=approach)
+    out = {}
+    for name in protocols:
+        t0 = time.perf_counter()
+        a = evaluate(models, name, sources=sources, progress=False, workers=workers)
+        b = evaluate(models, name, sources=sources, progress=False, workers=workers, controller=new)
+        out[name] = {"wall_s": time.perf_counter() - t0, "sources": {}}
+        for s in a.sources:
+            pa, pb = _row(a.sources[s]), _row(b.sources[s])
+            bad = [f"{t.name}:{t.outcome}" for t in b.sources[s].trials
+                   if t.outcome != "target_reached" or t.all_poured or (t.spilled_ml or 0.0) > 0.5]
+            out[name]["sources"][s] = {"paper": pa, "new": pb, "duration_change": pb[3] / pa[3] - 1.0, "not_clean": bad}
+    return out
+
+
+def sensitivity(workers: int) -> list[dict]:
+    from pourfeel.control.controller import ControllerParams
+    from pourfeel.control.outflow import OutflowParams
+    from pourfeel.evaluation.runner import evaluate
+
+    rows = []
+    for cd in (0.45, 0.6, 0.75):
+        for lf in (0.3, 0.6, 0.9):
+            cp = ControllerParams(stop="predictive", outflow=OutflowParams(discharge_coefficient=cd, lag_factor=lf))
+            r = evaluate(None, "table2", sources=["ft"], progress=False, workers=workers, controller=cp).sources["ft"]
+            rows.append({"discharge_coefficient": cd, "lag_factor": lf, "avg_ml": r.avg_ml, "rmse_ml": r.rmse_ml,
+                         "std_ml": r.std_ml})
+    return rows
+
+
+def weigh(trials: int) -> dict:
+    import mujoco
+
+    from pourfeel.kinematics import EndEffectorWrench
+    from pourfeel.sim.arms import joint_names_in
+    from pourfeel.sim.world import SimCell, SimRobot, WorldConfig
+    from pourfeel.units import GRAVITY
+
+    w = WorldConfig()
+    errs = []
+    for seed in range(trials):
+        fill = (120.0, 200.0, 300.0, 400.0)[seed % 4]
+        cell = SimCell(w, source_ml=fill, seed=seed)
+        cell.go_to_pour_pose()
+        robot = SimRobot(cell)
+        m = copy.deepcopy(cell.nominal)  # the arm without its load: the cup and water weigh nothing
+        for body in ("cup", "liquid"):
+            b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
+            m.body_mass[b] = 0.0
+            m.body_inertia[b] = 0.0
+        d = mujoco.MjData(m)
+        ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in joint_names_in(m)]
+        qadr, dadr = m.jnt_qposadr[ids], m.jnt_dofadr[ids]
+        wrench = EndEffectorWrench(cell.nominal).wrench
+        for _ in range(20):
+            robot.read()
+            robot.tick()
+        fz = []
+        for _ in range(100):  # the paper's 1 s baseline
+            s = robot.read()
+            d.qpos[qadr] = s.q
+            mujoco.mj_forward(m, d)
+            fz.append(wrench(s.q, s.tau.mean(axis=0) - d.qfrc_bias[dadr])[2])
+            robot.tick()
+        est = (float(np.mean(fz)) / GRAVITY - w.source_container.empty_mass_kg) * 1000.0
+        errs.append(est - fill)
+    e = np.array(errs)
+    return {"trials": trials, "mean_ml": float(e.mean()), "std_ml": float(e.std()), "max_abs_ml": float(np.abs(e).max())}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--protocols", default="table2,novel-locations,novel-grasps,user")
+    ap.add_argument("--sources", default="ft,analytical-fz")
+    ap.add_argument("--models", default=None)
+    ap.add_argument("--stop", default="predictive")
+    ap.add_argument("--approach", default="fast")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--sensitivity", action="store_true")
+    ap.add_argument("--weigh", action="store_true")
+    ap.add_argument("--trials", type=int, default=12)
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args()
+    if a.weigh:
+        res = weigh(a.trials)
+        print(json.dumps(res, indent=2) if a.json else
+              f"held-weight fill error over {res['trials']} trials: mean {res['mean_ml']:+.1f} ml, "
+              f"std {res['std_ml']:.1f} ml, worst {res['max_abs_ml']:.1f} ml")
+        return
+    if a.sensitivity:
+        rows = sensitivity(a.workers)
+        if a.json:
+            print(json.dumps(rows, indent=2))
+            return
+        print("| discharge coefficient | lag factor | Avg | RMSE | Std |\n|---:|---:|---:|---:|---:|")
+        for r in rows:
+            print(f"| {r['discharge_coefficient']} | {r['lag_factor']} | {r['avg_ml']:+.2f} | {r['rmse_ml']:.2f} | {r['std_ml']:.2f} |")
+        return
+    res = compare(a.protocols.split(","), a.sources.split(","), a.models, a.workers, a.stop, a.approach)
+    if a.json:
+        print(json.dumps(res, indent=2))
+        return
+    for name, r in res.items():
+        print(f"\n{name} ({r['wall_s']:.0f} s)\n| source | paper Avg/RMSE/Std | paper s | new Avg/RMSE/Std | new s | duration | not clean |")
+        print("|:---|---:|---:|---:|---:|---:|:---|")
+        for s, x in r["sources"].items():
+            p, n = x["paper"], x["new"]
+            print(f"| {s} | {p[0]:+.1f} / {p[1]:.1f} / {p[2]:.1f} | {p[3]:.1f} | {n[0]:+.1f} / {n[1]:.1f} / {n[2]:.1f} | "
+                  f"{n[3]:.1f} | {x['duration_change'] * 100:+.0f} % | {', '.join(x['not_clean']) or '-'} |")
+
+
+if __name__ == "__main__":
+    main()
