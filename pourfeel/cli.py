@@ -133,7 +133,7 @@ def _controller(stop: str, approach: str) -> Any:
 _RERUN_HELP = ("Live view in Rerun (the rerun extra): 'viewer' starts the Rerun viewer (or uses the one "
                "running), rerun+http://HOST:PORT/proxy streams to a running viewer, ")
 RerunOpt = Annotated[str | None, typer.Option("--rerun", metavar="viewer|URL|FILE.rrd", help=_RERUN_HELP + "FILE.rrd records the pour (open it with `rerun FILE.rrd`).")]
-RerunManyOpt = Annotated[str | None, typer.Option("--rerun", metavar="viewer|URL|FOLDER", help=_RERUN_HELP + "a FOLDER records one .rrd per pour (simulated pours only).")]
+RerunManyOpt = Annotated[str | None, typer.Option("--rerun", metavar="viewer|URL|FOLDER", help=_RERUN_HELP + "a FOLDER records one .rrd per pour.")]
 
 
 def _fail(exc: Exception | str, as_json: bool = False, *, code: int = EXIT_BAD_INPUT, result: Any = None) -> NoReturn:
@@ -531,16 +531,16 @@ def collect(
         _workers("--workers", workers)
         check_output_dir(out, option="--out")
         params = CampaignParams(trials=trials, seed=seed)
-        if rerun is not None and robot is not None:
-            raise _contradiction("--rerun", "--robot", "collect streams simulated pours only")
         live = _live(rerun, many=True)
         hw = _hardware_rig(robot, scale, "collect")
         if hw is not None:
             from pourfeel.hardware.trials import collect_hardware
 
             factory, sc, operator = hw
+            if live is not None:
+                live.start()
             report = collect_hardware(out, params, robot_factory=factory, scale=sc, world=_world(world, "gen3"),
-                                      operator=operator, progress=False)
+                                      operator=operator, progress=False, live=live)
         else:
             w = _world(world, arm)
             if live is not None:
@@ -677,13 +677,13 @@ def evaluate(
             if s in feedbacks_for(w) or s not in ("tactile", "multimodal"):
                 continue
             check_feedback_for_arm(s, w)
-        if rerun is not None and robot is not None:
-            raise _contradiction("--rerun", "--robot", "evaluate streams simulated pours only")
         live = _live(rerun, many=True)
         hw = _hardware_rig(robot, scale, "evaluate")
         if hw is not None:
+            if live is not None:
+                live.start()
             result = _evaluate_on_hardware(hw, ctx, models, protocol, out, srcs, seed, _world(world, "gen3"),
-                                           robot or "", as_json, cp)
+                                           robot or "", as_json, cp, live)
         else:
             result = run_evaluate(models, protocol, out, srcs,
                                   seed, workers, w, progress=not as_json,
@@ -753,7 +753,7 @@ def _kortex_robot(host: str, dry_run: bool = False):
 
 
 def _evaluate_on_hardware(hw, ctx, models, protocol, out, srcs, seed, w, robot: str, as_json: bool,
-                          controller: Any = None) -> dict:
+                          controller: Any = None, live: Any = None) -> dict:
     """``evaluate --robot --scale``: the protocol poured on the arm, one trial at a time, weighed by
     the scale; the same metrics.json, tables and figures as in simulation."""
     from pourfeel.evaluation.cli_support import _write_outputs, check_evaluate_out, plan_sources
@@ -778,7 +778,7 @@ def _evaluate_on_hardware(hw, ctx, models, protocol, out, srcs, seed, w, robot: 
     with sc:
         res = run_eval(mdl, proto, w, sources=srcs, seed=seed, progress=False, workers=1, controller=controller,
                        trial_runner=hardware_eval_runner(robot_factory=factory, scale=sc, operator=operator,
-                                                         controller=controller, robot_name=robot))
+                                                         controller=controller, robot_name=robot, live=live))
     metrics = res.to_json()
     if not as_json:
         print_evaluation(res, console=console)

@@ -214,12 +214,9 @@ def test_a_viewer_address_nobody_answers_is_refused(tmp_path):
 
 
 @needs_rerun
-def test_rerun_contradicts_dry_run_and_the_hardware_campaigns(tmp_path):
+def test_rerun_contradicts_dry_run(tmp_path):
     code, out = run(*POUR_ARGS, "--robot", "franka:127.0.0.1", "--dry-run", "--rerun", str(tmp_path / "p.rrd"))
     assert code == 2 and "contradict" in out
-    code, out = run("collect", "--out", str(tmp_path / "ds"), "--robot", "kortex:10.0.0.2", "--scale", "ati:10.0.0.3",
-                    "--rerun", str(tmp_path / "v"))
-    assert code == 2 and "simulated pours only" in out
 
 
 @needs_rerun

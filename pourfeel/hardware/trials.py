@@ -49,11 +49,25 @@ def _prompt(spec: TrialSpec) -> str:
 
 def run_hardware_trial(spec: TrialSpec, *, robot_factory: Callable[[], Any], scale: Scale, world: WorldConfig,
                        operator: Operator, transfer_speed: float = 0.5, drain_s: float = 2.0,
-                       controller: ControllerParams | None = None):
+                       controller: ControllerParams | None = None, live: Any = None):
     """One campaign trial on the arm: (logged table, results), or :class:`TrialAborted`.
 
     ``controller``: the pour controller's settings (default the paper's); the trial's P and D
-    gains replace its PID gains as in simulation."""
+    gains replace its PID gains as in simulation. ``live``: a :class:`~pourfeel.live.LiveTarget`
+    the pour's time series are streamed to (its own recording, ``trial_<index>``)."""
+    from pourfeel.live import maybe_open
+
+    with maybe_open(live, f"collect trial {spec.index} (hardware)", f"trial_{spec.index:05d}") as view:
+        out = _hardware_trial(spec, robot_factory=robot_factory, scale=scale, world=world, operator=operator,
+                              transfer_speed=transfer_speed, drain_s=drain_s, controller=controller, view=view)
+        if view is not None:
+            view.end(out[1])
+        return out
+
+
+def _hardware_trial(spec: TrialSpec, *, robot_factory: Callable[[], Any], scale: Scale, world: WorldConfig,
+                    operator: Operator, transfer_speed: float, drain_s: float,
+                    controller: ControllerParams | None, view: Any):
     from pourfeel.pour import cup_model
     from pourfeel.robot.session import plan_pour
 
@@ -90,8 +104,12 @@ def run_hardware_trial(spec: TrialSpec, *, robot_factory: Callable[[], Any], sca
                       c.stop_t if c.outcome is not None else None)
         fill(snap, c, reading.value_n)
         logger.tick(snap, extras)
+        if view is not None:
+            view.controller_tick(snap, reading, c)
 
     q_up7 = float(plan.q_upright[WRIST_JOINT])
+    if view is not None:
+        view.begin(target_ml=spec.target_ml, source_ml=spec.source_ml, feedback="ft (scale)", robot="hardware")
     try:
         robot.connect()
         try:
@@ -162,8 +180,10 @@ def _make_safe(robot, q_up7: float, speed: float) -> str:
 
 def collect_hardware(out_dir, params: CampaignParams, *, robot_factory: Callable[[], Any], scale: Scale,
                      world: WorldConfig | None = None, operator: Operator, robot_kind: str = "kortex",
-                     controller: ControllerParams | None = None, progress: bool = False) -> CampaignReport:
-    """Collect (or resume) the campaign on hardware into ``out_dir`` (one trial at a time)."""
+                     controller: ControllerParams | None = None, progress: bool = False,
+                     live: Any = None) -> CampaignReport:
+    """Collect (or resume) the campaign on hardware into ``out_dir`` (one trial at a time);
+    ``live``: each trial streamed to Rerun (:mod:`pourfeel.live`)."""
     from pourfeel.config import flatten
 
     world = world or WorldConfig()
@@ -173,13 +193,14 @@ def collect_hardware(out_dir, params: CampaignParams, *, robot_factory: Callable
     with scale:
         return run_campaign(out_dir, params,
                             lambda spec: run_hardware_trial(spec, robot_factory=robot_factory, scale=scale,
-                                                            world=world, operator=operator, controller=controller),
+                                                            world=world, operator=operator, controller=controller,
+                                                            live=live),
                             workers=1, progress=progress, world_config_json=ident)
 
 
 def hardware_eval_runner(*, robot_factory: Callable[[], Any], scale: Scale, operator: Operator,
                          params: Any = None, controller: ControllerParams | None = None,
-                         robot_name: str = "") -> Callable[..., Any]:
+                         robot_name: str = "", live: Any = None) -> Callable[..., Any]:
     """A ``trial_runner`` for :func:`pourfeel.evaluation.runner.evaluate`: each protocol trial is
     poured on the arm by the hardware session and weighed by the scale once it has settled.
 
@@ -190,6 +211,7 @@ def hardware_eval_runner(*, robot_factory: Callable[[], Any], scale: Scale, oper
 
     from pourfeel.errors import PourfeelError
     from pourfeel.evaluation.runner import TrialOutcome, trial_grasp, trial_location
+    from pourfeel.live import maybe_open
     from pourfeel.robot.session import hardware_pour
 
     faults = ("driver_error", "robot_fault", "robot_state_stale", "robot_state_nan", "interrupted", "refused")
@@ -207,10 +229,14 @@ def hardware_eval_runner(*, robot_factory: Callable[[], Any], scale: Scale, oper
         try:
             scale.wait_empty_and_settled()
             scale.tare()
-            res = hardware_pour(robot_factory(), world, source_ml=trial.source_ml, target_ml=trial.target_ml,
-                                speed_mlps=trial.speed_mlps, feedback=source, models=dict(models) if models else None,
-                                location=loc, grasp=trial_grasp(trial, world), params=params,
-                                controller=controller, robot_name=robot_name)
+            with maybe_open(live, f"{trial.name} ({source}, hardware)", f"{index:03d}_{trial.name}_{source}") as view:
+                res = hardware_pour(robot_factory(), world, source_ml=trial.source_ml, target_ml=trial.target_ml,
+                                    speed_mlps=trial.speed_mlps, feedback=source,
+                                    models=dict(models) if models else None, location=loc,
+                                    grasp=trial_grasp(trial, world), params=params, controller=controller,
+                                    robot_name=robot_name, view=view)
+                if view is not None:
+                    view.end(res.to_json())
             if res.outcome in faults:
                 return failed(res.outcome, res.detail, res.duration_s)
             after = scale.wait_settled()

@@ -3,6 +3,7 @@ receiver plate weighs; same sampling, logger and dataset format as in simulation
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import multiprocessing as mp
 import re
@@ -83,7 +84,13 @@ def test_collect_on_hardware_marks_an_aborted_trial_and_resumes(standin, tmp_pat
         # 1 s (it still ends the trial whose stream is stopped) and the controller's its maximum
         cp = ControllerParams(stale_s=2.0)
         out = tmp_path / "hw"
-        rep = collect_hardware(out, params, robot_factory=robot, scale=scale(), operator=operator, controller=cp)
+        live = None
+        if importlib.util.find_spec("rerun") is not None:  # each trial streamed to its own recording
+            from pourfeel.live import LiveTarget
+
+            live = LiveTarget(folder=str(tmp_path / "views"))
+        rep = collect_hardware(out, params, robot_factory=robot, scale=scale(), operator=operator, controller=cp,
+                               live=live)
         assert rep.written == 1 and len(rep.failed) == 1, rep
         assert "aborted" in rep.failed[0].error and "robot_state_stale" in rep.failed[0].error
         rep2 = collect_hardware(out, params, robot_factory=robot, scale=scale(), operator=operator, controller=cp)
@@ -91,6 +98,8 @@ def test_collect_on_hardware_marks_an_aborted_trial_and_resumes(standin, tmp_pat
     child.join(timeout=10)
     assert rep2.skipped == 1 and rep2.written == 1 and not rep2.failed, rep2
     assert len(prompts) == 3, "each attempt asked the operator once"
+    if live is not None:  # the first trial's recording, and the aborted one's (what it logged, kept)
+        assert (tmp_path / "views" / "trial_00000.rrd").is_file() and (tmp_path / "views" / "trial_00001.rrd").is_file()
     ds = Dataset.open(out)
     assert sorted(ds.completed_indices()) == [0, 1]
     import json
@@ -107,7 +116,8 @@ def test_collect_on_hardware_marks_an_aborted_trial_and_resumes(standin, tmp_pat
         assert np.all(np.isnan(np.asarray(t.column("true_poured_n")))), "no truth on hardware"
 
 
-def test_evaluate_on_hardware_weighs_each_pour(standin):
+def test_evaluate_on_hardware_weighs_each_pour(standin, tmp_path):
+    """... and, with rerun-sdk installed, streams the pour's time series to its own recording."""
     from pourfeel.evaluation.protocols import load_protocol
     from pourfeel.evaluation.runner import evaluate, subset
     from pourfeel.hardware.trials import hardware_eval_runner
@@ -124,6 +134,11 @@ def test_evaluate_on_hardware_weighs_each_pour(standin):
     child.start()
     udp_port, tcp_port = ports.get(timeout=60)
     prompts: list[str] = []
+    live = None
+    if importlib.util.find_spec("rerun") is not None:
+        from pourfeel.live import LiveTarget
+
+        live = LiveTarget(folder=str(tmp_path / "views"))
     try:
         with StandinArm(cell, host=HOST, clock=clock, start_q=cell.waypoints["lift"]) as arm:
             arm.on_tick.append(lambda snap: wrench.__setitem__(slice(None), list(snap.ft[-1]))
@@ -134,7 +149,7 @@ def test_evaluate_on_hardware_weighs_each_pour(standin):
                 robot_factory=lambda: KortexRobot(HOST, ("admin", "admin"), q_reference=arm.q, clock=clock,
                                                   stale_after_s=2.0),
                 scale=scale, operator=prompts.append, robot_name=f"kortex:{HOST}",
-                controller=ControllerParams(stale_s=2.0))  # one interpreter for everything (see above)
+                controller=ControllerParams(stale_s=2.0), live=live)  # one interpreter for everything (see above)
             with scale:
                 res = evaluate(None, proto, WorldConfig(), sources=["analytical-fz"], progress=False,
                                trial_runner=runner)
@@ -150,6 +165,15 @@ def test_evaluate_on_hardware_weighs_each_pour(standin):
     assert abs(t["poured_ml"] - received) < 5.0
     assert abs(t["error_ml"] - (t["poured_ml"] - trial.target_ml)) < 1e-9
     assert {"name", "error_ml", "all_poured", "duration_s"} <= set(t)
+    if live is not None:
+        from tests.test_live import column, read_rrd
+
+        files = sorted((tmp_path / "views").glob("*.rrd"))
+        assert [f.name for f in files] == [f"000_{trial.name}_analytical-fz.rrd"]
+        rec = read_rrd(files[0])
+        est = column(rec["/poured/estimate"], "Scalars:scalars")[:, 0]
+        assert len(est) > 100 and np.nanmax(est) > 0.5 * trial.target_ml  # the pour's estimate, streamed
+        assert "/joint_torques" in rec and "/cell" not in rec  # no 3D cell on hardware
 
 
 def test_cli_hardware_options_refused_in_one_line(monkeypatch, tmp_path):
