@@ -6,9 +6,10 @@ at 75 % of the source ("to ensure pouring trials never result in simply dumping 
 
 Trial ``i``'s parameters and its simulator seed come from ``SeedSequence([campaign_seed, i])``
 alone, so the data do not depend on the worker count, the order trials finish in, or on which
-trials an interrupted run had already done. :func:`run_campaign` runs the trials in a process pool,
-writes each as it completes (atomically, see :mod:`pourfeel.data.dataset`) and resumes: run it
-again on the same folder and it does only what is missing.
+trials an interrupted run had already done. :func:`run_campaign` runs the trials in a process pool
+(or as tasks on a Ray cluster, :mod:`pourfeel.data.cluster`: the same files bit for bit), writes
+each as it completes (atomically, see :mod:`pourfeel.data.dataset`) and resumes: run it again on
+the same folder and it does only what is missing.
 
 On resume, a trial counts as done only if its file is whole, belongs to this dataset and holds
 this campaign's parameters for its index; any other trial file is moved into ``quarantine/``
@@ -35,7 +36,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
@@ -44,6 +45,9 @@ from pourfeel.config import Params, param
 from pourfeel.data.dataset import Dataset, DatasetInfo, TrialRecord, write_trial_file
 from pourfeel.errors import ConfigError, PourfeelError
 from pourfeel.units import ml_to_newton, newton_to_ml
+
+if TYPE_CHECKING:
+    from pourfeel.data.cluster import RayTarget
 
 _PAPER = "paper, Data Collection"
 
@@ -316,20 +320,36 @@ class _Outcome:
     wall_s: float
 
 
+def _trial_error(exc: BaseException) -> str:
+    """How a failed trial's error reads in the index: type, message and where it was raised."""
+    tb = traceback.extract_tb(exc.__traceback__)
+    where = f" (at {tb[-1].filename}:{tb[-1].lineno})" if tb else ""
+    return f"{type(exc).__name__}: {exc}{where}"
+
+
+def _call_trial(run_trial: RunTrial, spec: TrialSpec) -> tuple[pa.Table, Mapping[str, Any]]:
+    table, result = run_trial(spec)
+    if not isinstance(table, pa.Table):
+        raise TypeError(f"run_trial must return (pyarrow.Table, dict), got a {type(table).__name__} first")
+    return table, result
+
+
+def _write_outcome(root: str, info: DatasetInfo, spec: TrialSpec, table: pa.Table, result: Mapping[str, Any],
+                   t0: float) -> _Outcome:
+    """Write a trial's file (the one writer of every backend, so equal trials give equal bytes)."""
+    rec = write_trial_file(root, info, spec.index, spec.to_params(), table, result)
+    wall = time.perf_counter() - t0
+    return _Outcome(spec.index, dataclasses.replace(rec, wall_s=wall), None, wall)
+
+
 def _run_one(root: str, info: DatasetInfo, spec: TrialSpec, run_trial: RunTrial) -> _Outcome:
     """Run one trial and write its file (in a worker process, or inline with one worker)."""
     t0 = time.perf_counter()
     try:
-        table, result = run_trial(spec)
-        if not isinstance(table, pa.Table):
-            raise TypeError(f"run_trial must return (pyarrow.Table, dict), got a {type(table).__name__} first")
-        rec = write_trial_file(root, info, spec.index, spec.to_params(), table, result)
-        wall = time.perf_counter() - t0
-        return _Outcome(spec.index, dataclasses.replace(rec, wall_s=wall), None, wall)
+        table, result = _call_trial(run_trial, spec)
+        return _write_outcome(root, info, spec, table, result, t0)
     except Exception as exc:  # a failing trial must not take the campaign down
-        tb = traceback.extract_tb(exc.__traceback__)
-        where = f" (at {tb[-1].filename}:{tb[-1].lineno})" if tb else ""
-        return _Outcome(spec.index, None, f"{type(exc).__name__}: {exc}{where}", time.perf_counter() - t0)
+        return _Outcome(spec.index, None, _trial_error(exc), time.perf_counter() - t0)
 
 
 def _world_config(world: Mapping[str, Any] | str | None) -> dict[str, Any]:
@@ -387,6 +407,7 @@ def run_campaign(
     *,
     retry_failed: bool = True,
     mp_context: str = "spawn",
+    ray: RayTarget | None = None,
 ) -> CampaignReport:
     """Collect (or resume) a campaign into the dataset folder ``out_dir``.
 
@@ -401,6 +422,9 @@ def run_campaign(
         retry_failed: on resume, run again the trials whose last attempt failed.
         mp_context: ``"spawn"`` (default: safe next to threads, e.g. Rich's refresh thread or BLAS
             pools, which ``"fork"`` can deadlock on), ``"forkserver"`` or ``"fork"``.
+        ray: run the trials as Ray tasks there instead of in the process pool (``workers`` and
+            ``mp_context`` then do not apply; see :mod:`pourfeel.data.cluster`); the files written
+            are the pool's, bit for bit.
 
     Returns:
         A :class:`CampaignReport`; failed trials are in the index with their params and error.
@@ -408,6 +432,7 @@ def run_campaign(
     Raises:
         DatasetError: the folder holds another dataset or foreign files, or another process is
             writing to it.
+        ConfigError: ``ray`` is given and Ray is not installed (before anything is written).
         CampaignInterrupted: Ctrl-C or SIGTERM; every trial finished so far is kept, the workers
             are stopped.
     """
@@ -415,6 +440,10 @@ def run_campaign(
         raise ConfigError(f"workers must be an integer >= 1, got {workers!r}")
     if mp_context not in multiprocessing.get_all_start_methods():
         raise ConfigError(f"mp_context {mp_context!r} is not available; choose one of {multiprocessing.get_all_start_methods()}")
+    if ray is not None:
+        from pourfeel.data.cluster import load_ray
+
+        load_ray()  # a missing extra is one line before the folder is touched
     t_start = time.perf_counter()
     info = DatasetInfo(
         config={"world": _world_config(world_config_json), "campaign": params.dataset_config()},
@@ -460,7 +489,12 @@ def run_campaign(
         try:
             if prog is not None:
                 prog.start()
-            if n_workers == 1:
+            if ray is not None:
+                from pourfeel.data.cluster import run_on_ray
+
+                if todo:
+                    run_on_ray(ray, root, ds.info, specs, todo, run_trial, record)
+            elif n_workers == 1:
                 for i in todo:
                     record(_run_one(root, ds.info, specs[i], run_trial), specs[i])
             else:

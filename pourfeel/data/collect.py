@@ -10,7 +10,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pyarrow as pa
 
@@ -20,6 +20,9 @@ from pourfeel.data.groundtruth import ground_truth_error
 from pourfeel.pour import closed_loop_pour
 from pourfeel.sim.world import WorldConfig
 from pourfeel.units import newton_to_ml
+
+if TYPE_CHECKING:
+    from pourfeel.data.cluster import RayTarget
 
 
 def run_logged_trial(spec: TrialSpec, world: WorldConfig | None = None) -> tuple[pa.Table, Mapping[str, Any]]:
@@ -39,9 +42,9 @@ def run_logged_trial(spec: TrialSpec, world: WorldConfig | None = None) -> tuple
 
 
 def collect(out_dir: str | Path, params: CampaignParams, world: WorldConfig | None = None,
-            workers: int | None = None, progress: bool = True) -> CampaignReport:
-    """Collect (or resume) the campaign into ``out_dir``."""
+            workers: int | None = None, progress: bool = True, ray: RayTarget | None = None) -> CampaignReport:
+    """Collect (or resume) the campaign into ``out_dir`` (on Ray with ``ray``, see :mod:`pourfeel.data.cluster`)."""
     world = world or WorldConfig()
     fn = functools.partial(run_logged_trial, world=world)
     return run_campaign(out_dir, params, fn, workers=workers, progress=progress,
-                        world_config_json=flatten(world))
+                        world_config_json=flatten(world), ray=ray)
