@@ -470,11 +470,13 @@ def collect(
     arm: ArmOpt = None,
     robot: Annotated[str | None, typer.Option("--robot", help="Collect on a real arm: kortex:HOST (with --scale; the operator is prompted between trials).")] = None,
     scale: Annotated[str | None, typer.Option("--scale", help="The receiver's scale on hardware: ati:HOST[:PORT] (an ATI NetF/T or Axia over RDT).")] = None,
+    ray: Annotated[str | None, typer.Option("--ray", help="Run the trials on Ray: auto (a running cluster), local (a new instance here, --workers CPUs) or HOST:PORT; the same files as without. Needs pip install -e \".[ray]\".")] = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Collect the paper's training campaign: randomised F/T-fed pours logged at 100 Hz.
 
-    Run it again on the same folder to resume an interrupted campaign.
+    Run it again on the same folder to resume an interrupted campaign. With --ray on a cluster,
+    --workers is the most trials at once (default: all its CPUs).
     """
     from pourfeel.data.campaign import CampaignInterrupted, CampaignParams
     from pourfeel.data.collect import collect as run
@@ -484,7 +486,9 @@ def collect(
         lo, hi, _ = _param_range(CampaignParams, "trials")
         _integer("--trials", trials, int(lo), int(hi))
         _seed("--seed", seed)
-        _workers("--workers", workers)
+        target = _ray_target(ray, workers, robot)
+        if target is None or target.local:
+            _workers("--workers", workers)
         check_output_dir(out, option="--out")
         params = CampaignParams(trials=trials, seed=seed)
         hw = _hardware_rig(robot, scale, "collect")
@@ -495,7 +499,7 @@ def collect(
             report = collect_hardware(out, params, robot_factory=factory, scale=sc, world=_world(world, "gen3"),
                                       operator=operator, progress=False)
         else:
-            report = run(out, params, _world(world, arm), workers=workers, progress=not as_json)
+            report = run(out, params, _world(world, arm), workers=workers, progress=not as_json, ray=target)
     except CampaignInterrupted as exc:
         _fail(exc, as_json, code=130, result=exc.report.to_dict())
     except PourfeelError as exc:
@@ -513,6 +517,24 @@ def collect(
         _json(summary)
     else:
         console.print(summary)
+
+
+def _ray_target(address: str | None, workers: int | None, robot: str | None):
+    """The RayTarget of ``--ray`` (None without it); Ray missing is one line before any work."""
+    if address is None:
+        return None
+    from pourfeel.data.cluster import RayTarget, check_address, load_ray
+
+    check_address(address, "--ray")
+    if robot is not None:
+        raise _contradiction("--ray", "--robot", "a real arm's trials run on this machine")
+    load_ray()
+    if address == "local":
+        return RayTarget(address, num_cpus=workers)
+    from pourfeel.data.cluster import MAX_INFLIGHT
+
+    _integer("--workers", workers, 1, MAX_INFLIGHT, "trials at once on the cluster")
+    return RayTarget(address, max_inflight=workers)
 
 
 @dataset_app.command("info")

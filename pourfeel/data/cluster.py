@@ -148,9 +148,20 @@ def ray_session(target: RayTarget) -> Iterator[Any]:
         ray.shutdown()
 
 
+_ANSI_RE = re.compile(r"\x1b\[[0-9;]*m")
+
+
 def _first_line(exc: BaseException) -> str:
-    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    lines = [ln.strip() for ln in _ANSI_RE.sub("", str(exc)).splitlines() if ln.strip()]
+    lines = [ln for ln in lines if not ln.startswith("ray::")] or lines  # a task error's "ray::f() (pid=...)" header
     return lines[0] if lines else type(exc).__name__
+
+
+def _task_error(exc: BaseException) -> str:
+    """One line for a task that returned no result: what Ray says went wrong, and its cause."""
+    cause = getattr(exc, "cause", None)
+    inner = cause if isinstance(cause, BaseException) else exc
+    return f"Ray task failed ({type(inner).__name__}: {_first_line(inner)}); resume to retry"
 
 
 @functools.cache
@@ -239,8 +250,7 @@ def run_on_ray(
                     try:
                         got = ray.get(ref)
                     except ray.exceptions.RayError as exc:  # the task's worker or node died
-                        out = _Outcome(i, None, f"Ray task failed ({type(exc).__name__}: {_first_line(exc)}); "
-                                       "resume to retry", 0.0)
+                        out = _Outcome(i, None, _task_error(exc), 0.0)
                     else:
                         out = _outcome(root, info, specs[i], got)
                     record(out, specs[i])

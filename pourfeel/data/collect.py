@@ -35,6 +35,9 @@ def run_logged_trial(spec: TrialSpec, world: WorldConfig | None = None) -> tuple
     table = res.table
     gt = ground_truth_error(table)
     out = res.to_json()
+    # the trial's wall time depends on the machine and its load: the index keeps it (wall_s), the
+    # file does not, so that a seed gives the same trial files on any machine and backend
+    out.pop("wall_time_s", None)
     out["rows"] = table.num_rows
     out["ground_truth_rmse_ml"] = gt.rmse_ml
     out["ground_truth_bias_ml"] = gt.bias_ml
