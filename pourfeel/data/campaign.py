@@ -397,6 +397,15 @@ def _progress(enabled: bool, total: int) -> tuple[Any, Any]:
     return prog, prog.add_task("collecting", total=total)
 
 
+def _connected(ray: RayTarget | None) -> contextlib.AbstractContextManager[Any]:
+    """Connected to Ray for the campaign's duration (nothing without ``ray``)."""
+    if ray is None:
+        return contextlib.nullcontext()
+    from pourfeel.data.cluster import ray_session
+
+    return ray_session(ray)
+
+
 def run_campaign(
     out_dir: str | Path,
     params: CampaignParams,
@@ -432,7 +441,9 @@ def run_campaign(
     Raises:
         DatasetError: the folder holds another dataset or foreign files, or another process is
             writing to it.
-        ConfigError: ``ray`` is given and Ray is not installed (before anything is written).
+        ConfigError: ``ray`` is given and Ray is not installed, or ``auto`` finds no cluster
+            (before anything is written).
+        PourfeelError: Ray cannot connect or start.
         CampaignInterrupted: Ctrl-C or SIGTERM; every trial finished so far is kept, the workers
             are stopped.
     """
@@ -440,92 +451,89 @@ def run_campaign(
         raise ConfigError(f"workers must be an integer >= 1, got {workers!r}")
     if mp_context not in multiprocessing.get_all_start_methods():
         raise ConfigError(f"mp_context {mp_context!r} is not available; choose one of {multiprocessing.get_all_start_methods()}")
-    if ray is not None:
-        from pourfeel.data.cluster import load_ray
-
-        load_ray()  # a missing extra is one line before the folder is touched
     t_start = time.perf_counter()
-    info = DatasetInfo(
-        config={"world": _world_config(world_config_json), "campaign": params.dataset_config()},
-        seed=params.seed,
-        planned_trials=params.trials,
-    )
-    ds = Dataset.create(out_dir, info, exist_ok=True)
-    root = str(ds.root)
-    with _sigterm_as_interrupt(), ds.lock():
-        ds.prepare_writer()  # only under the lock: no live writer owns the temporary files
-        quarantined = tuple(ds.quarantine())  # bad files of this dataset, or not this campaign's trials
-        if ds._index_dirty:
-            ds.repair_index()
-        done = set(ds.completed_indices())
-        failed_before = {r.index for r in ds.failed()}
-        todo = [
-            i for i in range(params.trials) if i not in done and (retry_failed or i not in failed_before)
-        ]
-        skipped = len([i for i in range(params.trials) if i in done])
-        n_workers = min(workers or os.cpu_count() or 1, max(1, len(todo)))
-        written = rows = 0
-        prog, task = _progress(progress and bool(todo), len(todo))
-        n_failed = 0
-        if prog is not None and quarantined:
-            prog.console.print(f"[yellow]{len(quarantined)} bad trial file(s) moved into quarantine/ and run again:")
-            for q in quarantined[:20]:
-                prog.console.print(f"  {q['file']}: {q['reason']}", markup=False, highlight=False)
-
-        def record(out: _Outcome, spec: TrialSpec) -> None:
-            nonlocal written, rows, n_failed
-            if out.record is not None:
-                ds.add_record(out.record)
-                written += 1
-                rows += out.record.rows
-            else:
-                ds.write_failure(out.index, spec.to_params(), out.error or "unknown error", wall_s=out.wall_s)
-                n_failed += 1
-            if prog is not None:
-                prog.update(task, advance=1, description=f"collecting ({n_failed} failed)" if n_failed else "collecting")
-
-        specs = {i: sample_trial(params.seed, i, params) for i in todo}
-        interrupted = False
-        try:
-            if prog is not None:
-                prog.start()
-            if ray is not None:
-                from pourfeel.data.cluster import run_on_ray
-
-                if todo:
-                    run_on_ray(ray, root, ds.info, specs, todo, run_trial, record)
-            elif n_workers == 1:
-                for i in todo:
-                    record(_run_one(root, ds.info, specs[i], run_trial), specs[i])
-            else:
-                _run_pool(root, ds.info, specs, todo, run_trial, n_workers, mp_context, record)
-        except KeyboardInterrupt:
-            interrupted = True
-        finally:
-            if prog is not None:
-                prog.stop()
-        failed_now = [r for r in ds.failed() if r.index in specs]
-        if prog is not None and failed_now:
-            # the bar shows a count; say which trials failed and why before the caller moves on
-            prog.console.print(f"[yellow]{len(failed_now)} trial(s) failed (recorded in the index; a resume retries them):")
-            for r in failed_now[:20]:
-                prog.console.print(f"  trial {r.index}: {r.error}", markup=False, highlight=False)
-            if len(failed_now) > 20:
-                prog.console.print(f"  ... and {len(failed_now) - 20} more")
-        report = CampaignReport(
-            out_dir=root,
-            planned=params.trials,
-            skipped=skipped,
-            written=written,
-            failed=tuple(r for r in ds.failed() if r.index < params.trials),
-            rows_written=rows,
-            wall_s=time.perf_counter() - t_start,
-            interrupted=interrupted,
-            quarantined=quarantined,
+    with _connected(ray):  # a bad or unreachable Ray address fails before the folder is made
+        info = DatasetInfo(
+            config={"world": _world_config(world_config_json), "campaign": params.dataset_config()},
+            seed=params.seed,
+            planned_trials=params.trials,
         )
-    if interrupted:
-        raise CampaignInterrupted(report)
-    return report
+        ds = Dataset.create(out_dir, info, exist_ok=True)
+        root = str(ds.root)
+        with _sigterm_as_interrupt(), ds.lock():
+            ds.prepare_writer()  # only under the lock: no live writer owns the temporary files
+            quarantined = tuple(ds.quarantine())  # bad files of this dataset, or not this campaign's trials
+            if ds._index_dirty:
+                ds.repair_index()
+            done = set(ds.completed_indices())
+            failed_before = {r.index for r in ds.failed()}
+            todo = [
+                i for i in range(params.trials) if i not in done and (retry_failed or i not in failed_before)
+            ]
+            skipped = len([i for i in range(params.trials) if i in done])
+            n_workers = min(workers or os.cpu_count() or 1, max(1, len(todo)))
+            written = rows = 0
+            prog, task = _progress(progress and bool(todo), len(todo))
+            n_failed = 0
+            if prog is not None and quarantined:
+                prog.console.print(f"[yellow]{len(quarantined)} bad trial file(s) moved into quarantine/ and run again:")
+                for q in quarantined[:20]:
+                    prog.console.print(f"  {q['file']}: {q['reason']}", markup=False, highlight=False)
+
+            def record(out: _Outcome, spec: TrialSpec) -> None:
+                nonlocal written, rows, n_failed
+                if out.record is not None:
+                    ds.add_record(out.record)
+                    written += 1
+                    rows += out.record.rows
+                else:
+                    ds.write_failure(out.index, spec.to_params(), out.error or "unknown error", wall_s=out.wall_s)
+                    n_failed += 1
+                if prog is not None:
+                    prog.update(task, advance=1, description=f"collecting ({n_failed} failed)" if n_failed else "collecting")
+
+            specs = {i: sample_trial(params.seed, i, params) for i in todo}
+            interrupted = False
+            try:
+                if prog is not None:
+                    prog.start()
+                if ray is not None:
+                    from pourfeel.data.cluster import run_on_ray
+
+                    if todo:
+                        run_on_ray(ray, root, ds.info, specs, todo, run_trial, record)
+                elif n_workers == 1:
+                    for i in todo:
+                        record(_run_one(root, ds.info, specs[i], run_trial), specs[i])
+                else:
+                    _run_pool(root, ds.info, specs, todo, run_trial, n_workers, mp_context, record)
+            except KeyboardInterrupt:
+                interrupted = True
+            finally:
+                if prog is not None:
+                    prog.stop()
+            failed_now = [r for r in ds.failed() if r.index in specs]
+            if prog is not None and failed_now:
+                # the bar shows a count; say which trials failed and why before the caller moves on
+                prog.console.print(f"[yellow]{len(failed_now)} trial(s) failed (recorded in the index; a resume retries them):")
+                for r in failed_now[:20]:
+                    prog.console.print(f"  trial {r.index}: {r.error}", markup=False, highlight=False)
+                if len(failed_now) > 20:
+                    prog.console.print(f"  ... and {len(failed_now) - 20} more")
+            report = CampaignReport(
+                out_dir=root,
+                planned=params.trials,
+                skipped=skipped,
+                written=written,
+                failed=tuple(r for r in ds.failed() if r.index < params.trials),
+                rows_written=rows,
+                wall_s=time.perf_counter() - t_start,
+                interrupted=interrupted,
+                quarantined=quarantined,
+            )
+        if interrupted:
+            raise CampaignInterrupted(report)
+        return report
 
 
 def _run_pool(

@@ -128,6 +128,7 @@ def ray_session(target: RayTarget) -> Iterator[Any]:
     if ray.is_initialized():
         yield ray
         return
+    _probe(target.address)
     kwargs: dict[str, Any] = {"address": target.address, "log_to_driver": False}
     if target.local:
         import os
@@ -149,6 +150,23 @@ def ray_session(target: RayTarget) -> Iterator[Any]:
 
 
 _ANSI_RE = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def _probe(address: str, timeout_s: float = 5.0) -> None:
+    """A HOST:PORT that does not answer is one line now (Ray itself retries for minutes)."""
+    m = _ADDRESS_RE.match(address)
+    if m is None:
+        return  # auto or local
+    import socket
+
+    host, port = m.group(2).strip("[]"), int(m.group(3))
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            pass
+    except OSError as exc:
+        why = "timed out" if isinstance(exc, TimeoutError) else (exc.strerror or type(exc).__name__)
+        raise PourfeelError(f"no Ray cluster answers at {address} ({why}); start its head node with "
+                            "`ray start --head` there, or check the address (see the README)") from None
 
 
 def _first_line(exc: BaseException) -> str:
