@@ -74,7 +74,7 @@ def assert_same_dataset(a: Path, b: Path, n: int) -> None:
     assert info_doc(a) == info_doc(b)
 
 
-# --- without Ray -----------------------------------------------------------------------------
+# --- without a Ray session (these run before the module's instance starts) -------------------
 
 
 def test_addresses_are_checked():
@@ -120,6 +120,24 @@ def test_code_id_changes_with_the_code(tmp_path, monkeypatch):
         assert cluster.code_id() != here
     finally:
         cluster.code_id.cache_clear()
+
+
+def test_cli_refuses_an_address_nobody_answers_at_before_any_work(tmp_path):
+    """Before the module's Ray session starts: with one running, the campaign would use it."""
+    ray = pytest.importorskip("ray")
+    assert not ray.is_initialized()
+    from typer.testing import CliRunner
+
+    from pourfeel.cli import app
+
+    res = CliRunner().invoke(app, ["collect", "--out", str(tmp_path / "ds"), "--trials", "2",
+                                   "--ray", "127.0.0.1:1", "--json"])
+    assert res.exit_code == 2
+    doc = json.loads(res.stdout)
+    assert doc["exit_code"] == 2 and "no Ray cluster answers at 127.0.0.1:1" in doc["error"]
+    assert not (tmp_path / "ds").exists()
+    res = CliRunner().invoke(app, ["collect", "--out", str(tmp_path / "ds"), "--ray", "auto", "--workers", "0"])
+    assert res.exit_code == 2 and "--workers 0 is out of range" in res.output
 
 
 # --- on a local Ray instance -----------------------------------------------------------------
@@ -168,7 +186,8 @@ def test_a_node_with_other_code_writes_nothing(tmp_path, local_ray, monkeypatch)
     assert trial_files(tmp_path / "ds") == {}
 
 
-def test_ctrl_c_keeps_finished_trials_and_a_resume_completes_them(tmp_path, local_ray):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_a_stop_keeps_finished_trials_and_a_resume_completes_them(tmp_path, local_ray, sig):
     p = CampaignParams(trials=10, seed=3)
     root = tmp_path / "ds"
 
@@ -176,21 +195,25 @@ def test_ctrl_c_keeps_finished_trials_and_a_resume_completes_them(tmp_path, loca
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and not list((root / "data").glob("trial_*.parquet")):
             time.sleep(0.02)
-        os.kill(os.getpid(), signal.SIGINT)
+        os.kill(os.getpid(), sig)
 
     threading.Thread(target=interrupt_after_the_first_file, daemon=True).start()
     with pytest.raises(CampaignInterrupted, match="run the same command again") as exc:
         run_campaign(root, p, slow_run_trial, progress=False, ray=local_ray)
-    done = exc.value.report.complete
-    assert exc.value.report.interrupted and 1 <= done < 10
+    assert exc.value.report.interrupted
+    # every file written before the stop counts on resume (one the stop caught before its index
+    # record is indexed from its own metadata), and only the rest run
+    kept = len(trial_files(root))
+    assert 1 <= kept < 10 and exc.value.report.complete <= kept
     rep = run_campaign(root, p, fake_run_trial, progress=False, ray=local_ray)
-    assert rep.skipped == done and rep.written == 10 - done and not rep.failed
+    assert rep.skipped == kept and rep.written == 10 - kept and not rep.failed
     run_campaign(tmp_path / "ref", p, fake_run_trial, workers=2, progress=False)
     assert_same_dataset(root, tmp_path / "ref", 10)
 
 
-def test_cli_collect_on_ray_matches_the_pool(tmp_path, local_ray):
+def test_cli_collect_on_ray_matches_the_pool(tmp_path):
     """The simulated campaign itself, through `pourfeel collect --ray local` (its own Ray instance)."""
+    pytest.importorskip("ray")
     env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     outs = {}
     for name, extra in (("pool", ["--workers", "2"]), ("ray", ["--ray", "local", "--workers", "2"])):
