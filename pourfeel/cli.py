@@ -499,7 +499,8 @@ def collect(
             report = collect_hardware(out, params, robot_factory=factory, scale=sc, world=_world(world, "gen3"),
                                       operator=operator, progress=False)
         else:
-            report = run(out, params, _world(world, arm), workers=workers, progress=not as_json, ray=target)
+            on_ray = {} if target is None else {"ray": target}
+            report = run(out, params, _world(world, arm), workers=workers, progress=not as_json, **on_ray)
     except CampaignInterrupted as exc:
         _fail(exc, as_json, code=130, result=exc.report.to_dict())
     except PourfeelError as exc:
