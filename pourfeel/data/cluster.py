@@ -18,7 +18,9 @@ At most ``max_inflight`` trials are submitted at once (default: twice the cluste
 node never waits for its next trial while results, whole tables, stay bounded). A task that dies
 (a crash in native code, a lost node) is a failed trial in the index, as in the pool; it is not
 retried within the run, and a resume runs it again. Ctrl-C or SIGTERM cancels the trials in
-flight and keeps every finished one. Every node must run the same pourfeel: each task reports a
+flight and keeps every finished one. A cluster runs no task of a campaign whose process died; a
+``local`` instance ends with it, but for two idle Ray agent processes when it is SIGKILLed (Ray
+2.61.0 sees its raylet gone and does not exit them). Every node must run the same pourfeel: each task reports a
 hash of the pourfeel code it imported, and a trial from a node whose code differs from this
 process's is failed instead of written.
 """
