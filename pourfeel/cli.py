@@ -499,8 +499,9 @@ def collect(
             report = collect_hardware(out, params, robot_factory=factory, scale=sc, world=_world(world, "gen3"),
                                       operator=operator, progress=False)
         else:
-            on_ray = {} if target is None else {"ray": target}
-            report = run(out, params, _world(world, arm), workers=workers, progress=not as_json, **on_ray)
+            on_ray = {} if target is None else {"ray": target}  # --workers is then inside the target
+            report = run(out, params, _world(world, arm), workers=None if target else workers,
+                         progress=not as_json, **on_ray)
     except CampaignInterrupted as exc:
         _fail(exc, as_json, code=130, result=exc.report.to_dict())
     except PourfeelError as exc:

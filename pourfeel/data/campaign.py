@@ -431,9 +431,9 @@ def run_campaign(
         retry_failed: on resume, run again the trials whose last attempt failed.
         mp_context: ``"spawn"`` (default: safe next to threads, e.g. Rich's refresh thread or BLAS
             pools, which ``"fork"`` can deadlock on), ``"forkserver"`` or ``"fork"``.
-        ray: run the trials as Ray tasks there instead of in the process pool (``workers`` and
-            ``mp_context`` then do not apply; see :mod:`pourfeel.data.cluster`); the files written
-            are the pool's, bit for bit.
+        ray: run the trials as Ray tasks there instead of in the process pool (``workers`` must
+            then be None and ``mp_context`` does not apply; see :mod:`pourfeel.data.cluster`); the
+            files written are the pool's, bit for bit.
 
     Returns:
         A :class:`CampaignReport`; failed trials are in the index with their params and error.
@@ -449,6 +449,9 @@ def run_campaign(
     """
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
         raise ConfigError(f"workers must be an integer >= 1, got {workers!r}")
+    if ray is not None and workers is not None:
+        raise ConfigError("workers is the process pool's; on Ray give RayTarget(num_cpus=...) for a local "
+                          "instance or RayTarget(max_inflight=...) for a cluster")
     if mp_context not in multiprocessing.get_all_start_methods():
         raise ConfigError(f"mp_context {mp_context!r} is not available; choose one of {multiprocessing.get_all_start_methods()}")
     t_start = time.perf_counter()

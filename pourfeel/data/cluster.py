@@ -186,13 +186,20 @@ def _task_error(exc: BaseException) -> str:
 
 @functools.cache
 def code_id() -> str:
-    """A hash of the pourfeel code this process imported (every file under the package but
-    bytecode caches, with its relative path): equal on nodes that run the same pourfeel."""
+    """A hash of the pourfeel code this process imported (its version, and every ``.py`` file and
+    packaged data file, protocols and assets, with its relative path): equal on nodes that run
+    the same pourfeel, whether installed from a wheel or editable from the same commit."""
     import pourfeel
 
     pkg = Path(pourfeel.__file__).parent
+
+    def is_code(q: Path) -> bool:
+        rel = q.relative_to(pkg).parts
+        return q.is_file() and "__pycache__" not in rel and (
+            q.suffix == ".py" or (rel[0] == "protocols" and q.suffix == ".toml") or rel[0] == "assets")
+
     h = hashlib.sha256(pourfeel.__version__.encode() + b"\0")
-    for p in sorted(q for q in pkg.rglob("*") if q.is_file() and "__pycache__" not in q.parts):
+    for p in sorted(q for q in pkg.rglob("*") if is_code(q)):
         h.update(p.relative_to(pkg).as_posix().encode() + b"\0")
         h.update(hashlib.sha256(p.read_bytes()).digest())
     return f"{pourfeel.__version__}+{h.hexdigest()[:16]}"

@@ -87,6 +87,8 @@ def test_addresses_are_checked():
         RayTarget("auto", num_cpus=2)
     with pytest.raises(ConfigError, match="max_inflight 0"):
         RayTarget("auto", max_inflight=0)
+    with pytest.raises(ConfigError, match="workers is the process pool's"):
+        run_campaign("unused", CampaignParams(trials=1), fake_run_trial, workers=2, ray=RayTarget("local"))
 
 
 def test_without_ray_the_campaign_and_the_cli_stop_before_any_work(tmp_path, monkeypatch):
