@@ -20,9 +20,9 @@ node never waits for its next trial while results, whole tables, stay bounded). 
 retried within the run, and a resume runs it again. Ctrl-C or SIGTERM cancels the trials in
 flight and keeps every finished one. A cluster runs no task of a campaign whose process died; a
 ``local`` instance ends with it, but for two idle Ray agent processes when it is SIGKILLed (Ray
-2.61.0 sees its raylet gone and does not exit them). Every node must run the same pourfeel: each task reports a
-hash of the pourfeel code it imported, and a trial from a node whose code differs from this
-process's is failed instead of written.
+2.61.0 sees its raylet gone and does not exit them). Every node must run the same pourfeel: each
+task checks a hash of the pourfeel code it imported against this process's, and a trial on a
+node whose code differs is failed instead of written.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import hashlib
+import os
 import re
 import time
 from collections.abc import Callable, Iterator, Mapping
@@ -133,8 +134,6 @@ def ray_session(target: RayTarget) -> Iterator[Any]:
     _probe(target.address)
     kwargs: dict[str, Any] = {"address": target.address, "log_to_driver": False}
     if target.local:
-        import os
-
         kwargs.update(num_cpus=target.num_cpus or os.cpu_count() or 1, include_dashboard=False)
     try:
         ray.init(**kwargs)
