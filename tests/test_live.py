@@ -214,9 +214,11 @@ def test_a_viewer_address_nobody_answers_is_refused(tmp_path):
 
 
 @needs_rerun
-def test_rerun_contradicts_dry_run(tmp_path):
+def test_rerun_contradicts_dry_run_and_ray(tmp_path):
     code, out = run(*POUR_ARGS, "--robot", "franka:127.0.0.1", "--dry-run", "--rerun", str(tmp_path / "p.rrd"))
     assert code == 2 and "contradict" in out
+    code, out = run("collect", "--out", str(tmp_path / "ds"), "--ray", "local", "--rerun", str(tmp_path / "v"))
+    assert code == 2 and "--ray and --rerun contradict" in out and not (tmp_path / "ds").exists()
 
 
 @needs_rerun

@@ -6,9 +6,10 @@ at 75 % of the source ("to ensure pouring trials never result in simply dumping 
 
 Trial ``i``'s parameters and its simulator seed come from ``SeedSequence([campaign_seed, i])``
 alone, so the data do not depend on the worker count, the order trials finish in, or on which
-trials an interrupted run had already done. :func:`run_campaign` runs the trials in a process pool,
-writes each as it completes (atomically, see :mod:`pourfeel.data.dataset`) and resumes: run it
-again on the same folder and it does only what is missing.
+trials an interrupted run had already done. :func:`run_campaign` runs the trials in a process pool
+(or as tasks on a Ray cluster, :mod:`pourfeel.data.cluster`: the same files bit for bit), writes
+each as it completes (atomically, see :mod:`pourfeel.data.dataset`) and resumes: run it again on
+the same folder and it does only what is missing.
 
 On resume, a trial counts as done only if its file is whole, belongs to this dataset and holds
 this campaign's parameters for its index; any other trial file is moved into ``quarantine/``
@@ -35,7 +36,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
@@ -44,6 +45,9 @@ from pourfeel.config import Params, param
 from pourfeel.data.dataset import Dataset, DatasetInfo, TrialRecord, write_trial_file
 from pourfeel.errors import ConfigError, PourfeelError
 from pourfeel.units import ml_to_newton, newton_to_ml
+
+if TYPE_CHECKING:
+    from pourfeel.data.cluster import RayTarget
 
 _PAPER = "paper, Data Collection"
 
@@ -316,20 +320,36 @@ class _Outcome:
     wall_s: float
 
 
+def _trial_error(exc: BaseException) -> str:
+    """How a failed trial's error reads in the index: type, message and where it was raised."""
+    tb = traceback.extract_tb(exc.__traceback__)
+    where = f" (at {tb[-1].filename}:{tb[-1].lineno})" if tb else ""
+    return f"{type(exc).__name__}: {exc}{where}"
+
+
+def _call_trial(run_trial: RunTrial, spec: TrialSpec) -> tuple[pa.Table, Mapping[str, Any]]:
+    table, result = run_trial(spec)
+    if not isinstance(table, pa.Table):
+        raise TypeError(f"run_trial must return (pyarrow.Table, dict), got a {type(table).__name__} first")
+    return table, result
+
+
+def _write_outcome(root: str, info: DatasetInfo, spec: TrialSpec, table: pa.Table, result: Mapping[str, Any],
+                   t0: float) -> _Outcome:
+    """Write a trial's file (the one writer of every backend, so equal trials give equal bytes)."""
+    rec = write_trial_file(root, info, spec.index, spec.to_params(), table, result)
+    wall = time.perf_counter() - t0
+    return _Outcome(spec.index, dataclasses.replace(rec, wall_s=wall), None, wall)
+
+
 def _run_one(root: str, info: DatasetInfo, spec: TrialSpec, run_trial: RunTrial) -> _Outcome:
     """Run one trial and write its file (in a worker process, or inline with one worker)."""
     t0 = time.perf_counter()
     try:
-        table, result = run_trial(spec)
-        if not isinstance(table, pa.Table):
-            raise TypeError(f"run_trial must return (pyarrow.Table, dict), got a {type(table).__name__} first")
-        rec = write_trial_file(root, info, spec.index, spec.to_params(), table, result)
-        wall = time.perf_counter() - t0
-        return _Outcome(spec.index, dataclasses.replace(rec, wall_s=wall), None, wall)
+        table, result = _call_trial(run_trial, spec)
+        return _write_outcome(root, info, spec, table, result, t0)
     except Exception as exc:  # a failing trial must not take the campaign down
-        tb = traceback.extract_tb(exc.__traceback__)
-        where = f" (at {tb[-1].filename}:{tb[-1].lineno})" if tb else ""
-        return _Outcome(spec.index, None, f"{type(exc).__name__}: {exc}{where}", time.perf_counter() - t0)
+        return _Outcome(spec.index, None, _trial_error(exc), time.perf_counter() - t0)
 
 
 def _world_config(world: Mapping[str, Any] | str | None) -> dict[str, Any]:
@@ -377,6 +397,15 @@ def _progress(enabled: bool, total: int) -> tuple[Any, Any]:
     return prog, prog.add_task("collecting", total=total)
 
 
+def _connected(ray: RayTarget | None) -> contextlib.AbstractContextManager[Any]:
+    """Connected to Ray for the campaign's duration (nothing without ``ray``)."""
+    if ray is None:
+        return contextlib.nullcontext()
+    from pourfeel.data.cluster import ray_session
+
+    return ray_session(ray)
+
+
 def run_campaign(
     out_dir: str | Path,
     params: CampaignParams,
@@ -387,6 +416,7 @@ def run_campaign(
     *,
     retry_failed: bool = True,
     mp_context: str = "spawn",
+    ray: RayTarget | None = None,
 ) -> CampaignReport:
     """Collect (or resume) a campaign into the dataset folder ``out_dir``.
 
@@ -401,6 +431,9 @@ def run_campaign(
         retry_failed: on resume, run again the trials whose last attempt failed.
         mp_context: ``"spawn"`` (default: safe next to threads, e.g. Rich's refresh thread or BLAS
             pools, which ``"fork"`` can deadlock on), ``"forkserver"`` or ``"fork"``.
+        ray: run the trials as Ray tasks there instead of in the process pool (``workers`` must
+            then be None and ``mp_context`` does not apply; see :mod:`pourfeel.data.cluster`); the
+            files written are the pool's, bit for bit.
 
     Returns:
         A :class:`CampaignReport`; failed trials are in the index with their params and error.
@@ -408,90 +441,102 @@ def run_campaign(
     Raises:
         DatasetError: the folder holds another dataset or foreign files, or another process is
             writing to it.
+        ConfigError: ``ray`` is given and Ray is not installed, or ``auto`` finds no cluster
+            (before anything is written).
+        PourfeelError: Ray cannot connect or start.
         CampaignInterrupted: Ctrl-C or SIGTERM; every trial finished so far is kept, the workers
             are stopped.
     """
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
         raise ConfigError(f"workers must be an integer >= 1, got {workers!r}")
+    if ray is not None and workers is not None:
+        raise ConfigError("workers is the process pool's; on Ray give RayTarget(num_cpus=...) for a local "
+                          "instance or RayTarget(max_inflight=...) for a cluster")
     if mp_context not in multiprocessing.get_all_start_methods():
         raise ConfigError(f"mp_context {mp_context!r} is not available; choose one of {multiprocessing.get_all_start_methods()}")
     t_start = time.perf_counter()
-    info = DatasetInfo(
-        config={"world": _world_config(world_config_json), "campaign": params.dataset_config()},
-        seed=params.seed,
-        planned_trials=params.trials,
-    )
-    ds = Dataset.create(out_dir, info, exist_ok=True)
-    root = str(ds.root)
-    with _sigterm_as_interrupt(), ds.lock():
-        ds.prepare_writer()  # only under the lock: no live writer owns the temporary files
-        quarantined = tuple(ds.quarantine())  # bad files of this dataset, or not this campaign's trials
-        if ds._index_dirty:
-            ds.repair_index()
-        done = set(ds.completed_indices())
-        failed_before = {r.index for r in ds.failed()}
-        todo = [
-            i for i in range(params.trials) if i not in done and (retry_failed or i not in failed_before)
-        ]
-        skipped = len([i for i in range(params.trials) if i in done])
-        n_workers = min(workers or os.cpu_count() or 1, max(1, len(todo)))
-        written = rows = 0
-        prog, task = _progress(progress and bool(todo), len(todo))
-        n_failed = 0
-        if prog is not None and quarantined:
-            prog.console.print(f"[yellow]{len(quarantined)} bad trial file(s) moved into quarantine/ and run again:")
-            for q in quarantined[:20]:
-                prog.console.print(f"  {q['file']}: {q['reason']}", markup=False, highlight=False)
-
-        def record(out: _Outcome, spec: TrialSpec) -> None:
-            nonlocal written, rows, n_failed
-            if out.record is not None:
-                ds.add_record(out.record)
-                written += 1
-                rows += out.record.rows
-            else:
-                ds.write_failure(out.index, spec.to_params(), out.error or "unknown error", wall_s=out.wall_s)
-                n_failed += 1
-            if prog is not None:
-                prog.update(task, advance=1, description=f"collecting ({n_failed} failed)" if n_failed else "collecting")
-
-        specs = {i: sample_trial(params.seed, i, params) for i in todo}
-        interrupted = False
-        try:
-            if prog is not None:
-                prog.start()
-            if n_workers == 1:
-                for i in todo:
-                    record(_run_one(root, ds.info, specs[i], run_trial), specs[i])
-            else:
-                _run_pool(root, ds.info, specs, todo, run_trial, n_workers, mp_context, record)
-        except KeyboardInterrupt:
-            interrupted = True
-        finally:
-            if prog is not None:
-                prog.stop()
-        failed_now = [r for r in ds.failed() if r.index in specs]
-        if prog is not None and failed_now:
-            # the bar shows a count; say which trials failed and why before the caller moves on
-            prog.console.print(f"[yellow]{len(failed_now)} trial(s) failed (recorded in the index; a resume retries them):")
-            for r in failed_now[:20]:
-                prog.console.print(f"  trial {r.index}: {r.error}", markup=False, highlight=False)
-            if len(failed_now) > 20:
-                prog.console.print(f"  ... and {len(failed_now) - 20} more")
-        report = CampaignReport(
-            out_dir=root,
-            planned=params.trials,
-            skipped=skipped,
-            written=written,
-            failed=tuple(r for r in ds.failed() if r.index < params.trials),
-            rows_written=rows,
-            wall_s=time.perf_counter() - t_start,
-            interrupted=interrupted,
-            quarantined=quarantined,
+    with _connected(ray):  # a bad or unreachable Ray address fails before the folder is made
+        info = DatasetInfo(
+            config={"world": _world_config(world_config_json), "campaign": params.dataset_config()},
+            seed=params.seed,
+            planned_trials=params.trials,
         )
-    if interrupted:
-        raise CampaignInterrupted(report)
-    return report
+        ds = Dataset.create(out_dir, info, exist_ok=True)
+        root = str(ds.root)
+        with _sigterm_as_interrupt(), ds.lock():
+            ds.prepare_writer()  # only under the lock: no live writer owns the temporary files
+            quarantined = tuple(ds.quarantine())  # bad files of this dataset, or not this campaign's trials
+            if ds._index_dirty:
+                ds.repair_index()
+            done = set(ds.completed_indices())
+            failed_before = {r.index for r in ds.failed()}
+            todo = [
+                i for i in range(params.trials) if i not in done and (retry_failed or i not in failed_before)
+            ]
+            skipped = len([i for i in range(params.trials) if i in done])
+            n_workers = min(workers or os.cpu_count() or 1, max(1, len(todo)))
+            written = rows = 0
+            prog, task = _progress(progress and bool(todo), len(todo))
+            n_failed = 0
+            if prog is not None and quarantined:
+                prog.console.print(f"[yellow]{len(quarantined)} bad trial file(s) moved into quarantine/ and run again:")
+                for q in quarantined[:20]:
+                    prog.console.print(f"  {q['file']}: {q['reason']}", markup=False, highlight=False)
+
+            def record(out: _Outcome, spec: TrialSpec) -> None:
+                nonlocal written, rows, n_failed
+                if out.record is not None:
+                    ds.add_record(out.record)
+                    written += 1
+                    rows += out.record.rows
+                else:
+                    ds.write_failure(out.index, spec.to_params(), out.error or "unknown error", wall_s=out.wall_s)
+                    n_failed += 1
+                if prog is not None:
+                    prog.update(task, advance=1, description=f"collecting ({n_failed} failed)" if n_failed else "collecting")
+
+            specs = {i: sample_trial(params.seed, i, params) for i in todo}
+            interrupted = False
+            try:
+                if prog is not None:
+                    prog.start()
+                if ray is not None:
+                    from pourfeel.data.cluster import run_on_ray
+
+                    if todo:
+                        run_on_ray(ray, root, ds.info, specs, todo, run_trial, record)
+                elif n_workers == 1:
+                    for i in todo:
+                        record(_run_one(root, ds.info, specs[i], run_trial), specs[i])
+                else:
+                    _run_pool(root, ds.info, specs, todo, run_trial, n_workers, mp_context, record)
+            except KeyboardInterrupt:
+                interrupted = True
+            finally:
+                if prog is not None:
+                    prog.stop()
+            failed_now = [r for r in ds.failed() if r.index in specs]
+            if prog is not None and failed_now:
+                # the bar shows a count; say which trials failed and why before the caller moves on
+                prog.console.print(f"[yellow]{len(failed_now)} trial(s) failed (recorded in the index; a resume retries them):")
+                for r in failed_now[:20]:
+                    prog.console.print(f"  trial {r.index}: {r.error}", markup=False, highlight=False)
+                if len(failed_now) > 20:
+                    prog.console.print(f"  ... and {len(failed_now) - 20} more")
+            report = CampaignReport(
+                out_dir=root,
+                planned=params.trials,
+                skipped=skipped,
+                written=written,
+                failed=tuple(r for r in ds.failed() if r.index < params.trials),
+                rows_written=rows,
+                wall_s=time.perf_counter() - t_start,
+                interrupted=interrupted,
+                quarantined=quarantined,
+            )
+        if interrupted:
+            raise CampaignInterrupted(report)
+        return report
 
 
 def _run_pool(

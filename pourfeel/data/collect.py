@@ -11,7 +11,7 @@ import contextlib
 import functools
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pyarrow as pa
 
@@ -21,6 +21,9 @@ from pourfeel.data.groundtruth import ground_truth_error
 from pourfeel.pour import closed_loop_pour
 from pourfeel.sim.world import WorldConfig
 from pourfeel.units import newton_to_ml
+
+if TYPE_CHECKING:
+    from pourfeel.data.cluster import RayTarget
 
 
 def run_logged_trial(spec: TrialSpec, world: WorldConfig | None = None,
@@ -40,6 +43,9 @@ def run_logged_trial(spec: TrialSpec, world: WorldConfig | None = None,
     table = res.table
     gt = ground_truth_error(table)
     out = res.to_json()
+    # the trial's wall time depends on the machine and its load: the index keeps it (wall_s), the
+    # file does not, so that a seed gives the same trial files on any machine and backend
+    out.pop("wall_time_s", None)
     out["rows"] = table.num_rows
     out["ground_truth_rmse_ml"] = gt.rmse_ml
     out["ground_truth_bias_ml"] = gt.bias_ml
@@ -47,10 +53,12 @@ def run_logged_trial(spec: TrialSpec, world: WorldConfig | None = None,
 
 
 def collect(out_dir: str | Path, params: CampaignParams, world: WorldConfig | None = None,
-            workers: int | None = None, progress: bool = True, live: Any = None) -> CampaignReport:
-    """Collect (or resume) the campaign into ``out_dir``; with ``live`` (a
-    :class:`~pourfeel.live.LiveTarget`) every trial's pour is streamed there as well."""
+            workers: int | None = None, progress: bool = True, live: Any = None,
+            ray: RayTarget | None = None) -> CampaignReport:
+    """Collect (or resume) the campaign into ``out_dir`` (on Ray with ``ray``, see
+    :mod:`pourfeel.data.cluster`); with ``live`` (a :class:`~pourfeel.live.LiveTarget`) every
+    trial's pour is streamed there as well (not with ``ray``: the pours run on other nodes)."""
     world = world or WorldConfig()
     fn = functools.partial(run_logged_trial, world=world, live=live)
     return run_campaign(out_dir, params, fn, workers=workers, progress=progress,
-                        world_config_json=flatten(world))
+                        world_config_json=flatten(world), ray=ray)
