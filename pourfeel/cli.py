@@ -740,6 +740,7 @@ def reproduce(
     workers: Annotated[int | None, typer.Option(help="Worker processes, 1 to 4 per core (default: one per core).")] = None,
     world: WorldOpt = None,
     arm: ArmOpt = None,
+    ray: Annotated[str | None, typer.Option("--ray", help="Collect the campaign on Ray: auto (a running cluster), local (a new instance here) or HOST:PORT; training and evaluation stay on this machine (--workers). Needs pip install -e \".[ray]\".")] = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Everything, one command: collect, train, evaluate offline and in closed loop, write report.md.
@@ -751,8 +752,9 @@ def reproduce(
 
     try:
         _workers("--workers", workers)
+        target = _ray_target(ray, None, None)
         check_run_folder(out, option="--out")
-        res = run(out, quick=quick, world=_world(world, arm), workers=workers, progress=not as_json)
+        res = run(out, quick=quick, world=_world(world, arm), workers=workers, progress=not as_json, ray=target)
     except PourfeelError as exc:
         _fail(exc, as_json)
     except OSError as exc:

@@ -302,6 +302,7 @@ def reproduce(
     seed: int = 0,
     sources: Sequence[str] = DEFAULT_SOURCES,
     train_config: Any = None,
+    ray: Any = None,
 ) -> dict[str, Any]:
     """Collect, train, evaluate and report, into ``out_dir`` (see the module docstring).
 
@@ -317,6 +318,8 @@ def reproduce(
         sources: feedback sources of the closed-loop evaluation.
         train_config: a :class:`~pourfeel.estimators.training.TrainConfig` (default: the
             paper's regime with ``sizes.epochs``).
+        ray: a :class:`~pourfeel.data.cluster.RayTarget`: the campaign runs on Ray (the same
+            trial files); training and evaluation stay in local processes.
 
     Raises:
         OutputError: ``out_dir`` cannot hold a run (checked before any work).
@@ -351,7 +354,8 @@ def reproduce(
 
     # 1. the campaign (resumes itself)
     t0 = time.perf_counter()
-    report = collect(root / "dataset", campaign, world, workers=n_workers, progress=progress)
+    report = (collect(root / "dataset", campaign, world, progress=progress, ray=ray) if ray is not None
+              else collect(root / "dataset", campaign, world, workers=n_workers, progress=progress))
     timings["collect"] = time.perf_counter() - t0
     ds = Dataset.open(root / "dataset")
 

@@ -226,3 +226,28 @@ def test_cli_collect_on_ray_matches_the_pool(tmp_path):
         outs[name] = json.loads(res.stdout)  # Ray writes nothing on stdout: the JSON stays whole
     assert outs["ray"]["written"] == outs["pool"]["written"] == 3
     assert_same_dataset(tmp_path / "pool", tmp_path / "ray", 3)
+
+
+def test_reproduce_hands_its_campaign_to_ray(monkeypatch, tmp_path):
+    """`reproduce --ray` collects on Ray (the same collect, with the target) and nothing else changes."""
+    import pourfeel.evaluation.reproduce as rp
+    from pourfeel.data.cluster import RayTarget
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake_collect(out, params, world, **kw):
+        seen.update(kw)
+        raise Stop
+
+    monkeypatch.setattr(rp, "collect", fake_collect)
+    target = RayTarget("local", num_cpus=2)
+    with pytest.raises(Stop):
+        rp.reproduce(tmp_path / "run", quick=True, workers=1, progress=False, ray=target)
+    assert seen["ray"] is target and "workers" not in seen
+    seen.clear()
+    with pytest.raises(Stop):
+        rp.reproduce(tmp_path / "run", quick=True, workers=1, progress=False)
+    assert "ray" not in seen and seen["workers"] == 1
