@@ -80,7 +80,7 @@ def _pour_result(**kw: Any) -> pour_mod.PourResult:
 
 
 def _fake_evaluation(models: Any, protocol: Any, world: Any, sources: Any = (), seed: int = 0,
-                     progress: bool = True, workers: int = 1) -> EvaluationResult:
+                     progress: bool = True, workers: int = 1, **kw: Any) -> EvaluationResult:
     out = {s: SourceResult(s, tuple(TrialOutcome(t.name, i, 1.0, False, "target_reached", 0.0, t.target_ml + 1.0,
                                                  t.target_ml, t.source_ml, 5.0, 0.1, 7)
                                     for i, t in enumerate(protocol.trials)))
@@ -105,7 +105,7 @@ def fakes(monkeypatch) -> Calls:
         calls.add("open_loop_pour", **kw)
         return _pour_result(**kw)
 
-    def collect(out_dir, params, world=None, workers=None, progress=True):
+    def collect(out_dir, params, world=None, workers=None, progress=True, **kw):
         calls.add("collect", out=out_dir, trials=params.trials, seed=params.seed, workers=workers)
         failed = [SimpleNamespace(index=0)] if params.seed % 2 else []
         return SimpleNamespace(failed=failed, planned=params.trials,
