@@ -173,7 +173,7 @@ class ControllerParams(Params):
     )
     noise_k_level: float = param(
         8.0, lo=1.0, hi=100.0, unit="1",
-        doc="the plausible range widens to this many times the feedback's RMS over the pre-tilt "
+        doc="the plausible range widens to this many times the feedback's std over the pre-tilt "
             "hold when that is wider than the fixed bounds",
         source="8 sigma of a Gaussian is never met in a pour's ~3000 readings; the fixed bounds "
                "govern at the default sensor noise (the paper's behaviour)",
@@ -195,7 +195,7 @@ class ControllerParams(Params):
     )
     max_noise_n: float = param(
         0.3, lo=0.001, hi=10.0, unit="N",
-        doc="feedback whose RMS over the hold exceeds this is too noisy to pour by (~30 ml)",
+        doc="feedback whose std over the hold exceeds this is too noisy to pour by (~30 ml)",
         source="a broken estimator, not a noisy one: the noisiest working source here (Analytical "
                "Fz at 10x the torque noise) stays below 0.1 N",
     )
@@ -322,6 +322,7 @@ class PourController:
     def reset_hold(self) -> None:
         """Forget what :meth:`observe_hold` has seen (a new pour's hold begins)."""
         self._h_n = 0
+        self._h_sum = 0.0
         self._h_sum2 = 0.0
         self._h_rate = [0, 0.0, 0.0]  # count, sum, sum of squares of the sample-to-sample rate
         self._h_slope = [0, 0.0, 0.0]
@@ -338,6 +339,7 @@ class PourController:
         if prev is not None and t <= prev[0]:
             return  # no new sample
         self._h_n += 1
+        self._h_sum += v
         self._h_sum2 += v * v
         if prev is not None:
             r = (v - prev[1]) / (t - prev[0])
@@ -367,23 +369,24 @@ class PourController:
             m = h[1] / n
             return math.sqrt(max(h[2] / n - m * m, 0.0))
 
-        rms = math.sqrt(self._h_sum2 / self._h_n)
+        # the spread, not the offset: a constant bias is the plausibility bounds' to judge
+        spread = std([self._h_n, self._h_sum, self._h_sum2])
         rate_sd = std(self._h_rate)
         slope_sd = std(self._h_slope)
-        self.noise = {"rms_n": rms, "rate_std_nps": rate_sd, "slope_std_nps": slope_sd}
-        if rms > p.max_noise_n:
+        self.noise = {"std_n": spread, "rate_std_nps": rate_sd, "slope_std_nps": slope_sd}
+        if spread > p.max_noise_n:
             self._too_noisy = (
-                f"feedback RMS {rms:.3f} N over the still hold exceeds {p.max_noise_n:.3f} N: too noisy "
+                f"feedback std {spread:.3f} N over the still hold exceeds {p.max_noise_n:.3f} N: too noisy "
                 "to pour by (a broken or mis-calibrated source)"
             )
         # The fixed limits were set for sources as noisy as the defaults; only a source noisier than
         # they allow for gets limits that follow its noise (so the paper's pours are unchanged).
-        noisy = p.noise_k_level * rms > -self._lo or p.noise_k_rate * rate_sd > self._max_rate
+        noisy = p.noise_k_level * spread > -self._lo or p.noise_k_rate * rate_sd > self._max_rate
         self.noise["scaled"] = float(noisy)
         if not noisy:
             return
-        self._lo = min(self._lo, -p.noise_k_level * rms)
-        self._hi = self._hi + max(0.0, p.noise_k_level * rms - p.plausible_margin_n)
+        self._lo = min(self._lo, -p.noise_k_level * spread)
+        self._hi = self._hi + max(0.0, p.noise_k_level * spread - p.plausible_margin_n)
         self._max_rate = max(self._max_rate, p.noise_k_rate * rate_sd)
         self.onset.threshold = max(self._onset_threshold0, p.noise_k_onset * slope_sd)
 

@@ -86,7 +86,7 @@ def test_a_broken_source_is_still_stopped():
     c.step(FeedbackReading(2.0, 0.0, True), _snap(2.0))
     c.step(FeedbackReading(2.01, 2.5, True), _snap(2.01))  # +2.5 N in one tick: 250 N/s
     assert c.outcome == Outcome.FEEDBACK_IMPLAUSIBLE and "jumped" in c.detail
-    far = _held(0.5)  # RMS 0.5 N (~50 ml) over a still hold: not a working estimator
+    far = _held(0.5)  # a spread of 0.5 N (~50 ml) over a still hold: not a working estimator
     far.step(FeedbackReading(2.0, 0.0, True), _snap(2.0))
     assert far.outcome == Outcome.FEEDBACK_IMPLAUSIBLE and "too noisy" in far.detail
     assert far.state == State.RETURN or far.state == State.DONE
