@@ -238,7 +238,7 @@ def pour(
     source_ml: Annotated[float, typer.Option(help="Water in the source container [ml], > 0 and up to what the container holds (503 by default).")] = 220.0,
     target_ml: Annotated[float | None, typer.Option(help="Volume to pour [ml], in (0, --source-ml] (closed loop; required there).")] = None,
     speed_mlps: Annotated[float, typer.Option(help="Pour rate [ml/s], 1.0 to 509.7 (the controller's 0.01 to 5 N/s; closed loop).")] = 45.0,
-    feedback: Annotated[str, typer.Option(help="Closed loop: ft | analytical-fz | tactile | proprioceptive | multimodal (learned ones need --models).")] = "ft",
+    feedback: Annotated[str, typer.Option(help="Closed loop: ft | analytical-fz | tactile | proprioceptive | multimodal | hybrid (learned ones need --models).")] = "ft",
     models: Annotated[Path | None, typer.Option(help="Closed loop: folder of trained estimators (for learned feedback).")] = None,
     location: Annotated[str, typer.Option(help="Named receiver location: trained | novel_left | novel_right (or --receiver-xy, not both).")] = "trained",
     receiver_xy: Annotated[list[float] | None, typer.Option(help="Receiver centre X Y [m] instead of a named location (pass twice: --receiver-xy 0.5 --receiver-xy 0.1).")] = None,
@@ -543,13 +543,13 @@ def train(
     ctx: typer.Context,
     data: Annotated[Path, typer.Option(help="Dataset folder (from `pourfeel collect`).")],
     out: Annotated[Path, typer.Option(help="Models folder to write (one sub-folder per estimator).")],
-    estimators: Annotated[str, typer.Option(help="Comma-separated: tactile,proprioceptive,multimodal.")] = "tactile,proprioceptive,multimodal",
+    estimators: Annotated[str, typer.Option(help="Comma-separated: tactile,proprioceptive,multimodal (the paper's) and hybrid (Analytical Fz with a learned, pose-independent correction).")] = "tactile,proprioceptive,multimodal,hybrid",
     epochs: Annotated[int, typer.Option(help="Training epochs (paper: 2000).")] = 2000,
     seed: Annotated[int, typer.Option(help="Seed of the split, initialisation and shuffling.")] = 0,
     arm: Annotated[str | None, typer.Option("--arm", help="gen3 | fr3: the arm the dataset must come from (default: the dataset's own; fr3 data trains proprioceptive only).")] = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """Train the paper's estimators on a dataset (split by trial 210/20/20, Adam, step decay)."""
+    """Train the paper's estimators (split by trial 210/20/20, Adam, step decay) and the hybrid one on a dataset."""
     from pourfeel.estimators.pipeline import KINDS, train_all
     from pourfeel.estimators.training import TrainConfig
     from pourfeel.outputs import check_output_dir

@@ -59,6 +59,9 @@ WEIGHTS_MAX_BYTES = 256 << 20
 """Largest model.safetensors read [bytes] (the largest valid network is ~10 MB)."""
 
 _TACTILE_KINDS = ("tactile", "multimodal")
+EXTRA_KINDS = ("hybrid",)
+"""Estimators beyond the paper's three that a models folder may hold (:mod:`pourfeel.estimators.hybrid`)."""
+FOLDER_KINDS = (*KINDS, *EXTRA_KINDS)
 
 # ----------------------------------------------------------------------------------- writing
 
@@ -608,10 +611,10 @@ class ModelsFolder(Mapping[str, Estimator]):
         if not self.root.exists():
             raise CheckpointError(f"models folder not found: {self.root}")
         if not self.root.is_dir():
-            raise CheckpointError(f"models folder {self.root} is a file; valid: a folder with sub-folders {list(KINDS)}")
-        self._kinds = [k for k in KINDS if os.path.lexists(self.root / k)]
+            raise CheckpointError(f"models folder {self.root} is a file; valid: a folder with sub-folders {list(FOLDER_KINDS)}")
+        self._kinds = [k for k in FOLDER_KINDS if os.path.lexists(self.root / k)]
         if not self._kinds:
-            raise CheckpointError(f"{self.root} holds no estimator; expected sub-folders named {list(KINDS)}")
+            raise CheckpointError(f"{self.root} holds no estimator; expected sub-folders named {list(FOLDER_KINDS)}")
         self._loaded: dict[str, Estimator] = {}
 
     def __getitem__(self, kind: str) -> Estimator:
@@ -619,6 +622,11 @@ class ModelsFolder(Mapping[str, Estimator]):
             raise KeyError(kind)
         if kind not in self._loaded:
             sub = self.root / kind
+            if kind == "hybrid":
+                from pourfeel.estimators.hybrid import load_hybrid
+
+                self._loaded[kind] = load_hybrid(sub)
+                return self._loaded[kind]
             est = load_estimator(sub, expect_features=feature_names(kind))
             if est.kind != kind:
                 raise CheckpointError(f"{sub} holds a {est.kind} checkpoint, not {kind}")
@@ -653,8 +661,8 @@ def load_models(directory: str | Path, kinds: Sequence[str] | None = None) -> di
     wanted = list(kinds) if kinds is not None else list(folder)
     out: dict[str, Estimator] = {}
     for kind in wanted:
-        if kind not in KINDS:
-            raise CheckpointError(f"unknown kind {kind!r}; valid kinds are {list(KINDS)}")
+        if kind not in FOLDER_KINDS:
+            raise CheckpointError(f"unknown kind {kind!r}; valid kinds are {list(FOLDER_KINDS)}")
         if kind not in folder:
             raise CheckpointError(f"{folder.root} has no {kind} estimator (expected {folder.root / kind}/)")
         out[kind] = folder[kind]

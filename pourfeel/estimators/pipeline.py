@@ -1,8 +1,10 @@
 """Dataset folder in, models folder out: the ``pourfeel train`` pipeline.
 
-Every requested estimator is trained with the paper's regime on the same seeded trial split (so
-their test trials coincide) and written as ``DIR/<kind>/model.safetensors`` + ``config.json``. A
-checkpoint already in ``DIR`` that was trained with the same regime, seed and data is kept.
+Every requested estimator is trained on the same seeded trial split (so their test trials
+coincide) and written as ``DIR/<kind>/model.safetensors`` + ``config.json``: the paper's three
+with the paper's regime, the ``hybrid`` one (not the paper's, :mod:`pourfeel.estimators.hybrid`)
+with its own. A checkpoint already in ``DIR`` that was trained with the same regime, seed and
+data is kept.
 Before any training, the estimators asked for and the models folder are checked (a folder
 checkpoints cannot be written to is refused then, not after the training's work is done).
 """
@@ -18,7 +20,8 @@ from pourfeel.errors import ConfigError
 from pourfeel.estimators.checkpoint import check_writable
 from pourfeel.estimators.training import TrainConfig
 
-KINDS = ("tactile", "proprioceptive", "multimodal")
+KINDS = ("tactile", "proprioceptive", "multimodal", "hybrid")
+PAPER_KINDS = ("tactile", "proprioceptive", "multimodal")
 TACTILE_KINDS = ("tactile", "multimodal")
 
 
@@ -66,5 +69,39 @@ def train_all(data: str | Path, out: str | Path, kinds: Sequence[str] = KINDS, *
                           f"does not have; valid estimators for it: {list(kinds_for_arm(data_arm))}")
     check_writable(out, kinds)
     cfg = dataclasses.replace(config or TrainConfig(), epochs=epochs)
-    _, summary = train_models(data, out, epochs, seed, cfg, workers=1, progress=progress, kinds=kinds)
-    return {"dataset": str(data), "models": str(out), "arm": data_arm, "estimators": summary}
+    paper = [k for k in kinds if k in PAPER_KINDS]
+    summary: dict[str, Any] = {}
+    if paper:
+        _, summary = train_models(data, out, epochs, seed, cfg, workers=1, progress=progress, kinds=paper)
+    if "hybrid" in kinds:
+        summary["hybrid"] = train_hybrid_into(data, out, seed)
+    return {"dataset": str(data), "models": str(out), "arm": data_arm,
+            "estimators": {k: summary[k] for k in kinds}}
+
+
+def train_hybrid_into(data: str | Path, out: str | Path, seed: int = 0, config: Any = None) -> dict[str, Any]:
+    """Train (or keep, when its config, seed and data are unchanged) ``out/hybrid``; its summary."""
+    from pourfeel.data.dataset import Dataset
+    from pourfeel.errors import CheckpointError
+    from pourfeel.estimators.hybrid import HybridTrainConfig, load_hybrid, save_hybrid, train_hybrid
+    from pourfeel.evaluation.reproduce import dataset_fingerprint
+
+    cfg = config or HybridTrainConfig()
+    ds = Dataset.open(data)
+    fp = dataset_fingerprint(ds)
+    sub = Path(out) / "hybrid"
+    est = None
+    if sub.is_dir():
+        try:
+            old = load_hybrid(sub)
+        except CheckpointError:
+            old = None  # unreadable or foreign: train over it
+        if old is not None and (old.info.get("hybrid_config"), old.info.get("seed"),
+                                old.info.get("dataset_fingerprint")) == (cfg.to_json(), seed, fp):
+            est = old
+    reused = est is not None
+    if est is None:
+        est = train_hybrid(data, seed, cfg, dataset_fingerprint=fp)
+        save_hybrid(est, sub)
+    keys = ("best_epoch", "val_loss_n2", "rows", "train_seconds", "seed", "dataset_fingerprint", "hybrid_config")
+    return {**{k: est.info.get(k) for k in keys}, "reused": reused}

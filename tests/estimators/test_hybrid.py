@@ -1,0 +1,251 @@
+"""The hybrid estimator: its outflow model, training, checkpoints and feedback source."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from pourfeel.data import schema
+from pourfeel.errors import CheckpointError, ConfigError
+from pourfeel.estimators.hybrid import (
+    FEATURES,
+    N_TO_M3,
+    HybridEstimator,
+    HybridTrainConfig,
+    fit_hybrid,
+    load_hybrid,
+    save_hybrid,
+    trial_features,
+)
+from pourfeel.estimators.outflow import RetentionModel
+
+CYL = RetentionModel([0.0, 0.10], [0.04, 0.04])
+
+
+# ------------------------------------------------------------------------------- outflow
+
+
+@pytest.mark.parametrize("deg", [0.0, 10.0, 30.0, 45.0, 51.0])
+def test_cylinder_retention_matches_the_closed_form(deg):
+    # while the surface meets the side wall: V = pi R^2 (H - R tan(tilt))
+    t = math.radians(deg)
+    exact = math.pi * 0.04**2 * (0.10 - 0.04 * math.tan(t))
+    assert CYL.retained_m3(t) == pytest.approx(exact, rel=2e-4)
+
+
+def test_retention_is_full_upright_empty_on_its_side_and_never_rises():
+    tilts = np.linspace(-0.2, 2.0, 500)
+    v = CYL.retained_m3(tilts)
+    assert v[0] == pytest.approx(math.pi * 0.04**2 * 0.10, rel=1e-4)
+    assert CYL.retained_m3(math.pi / 2) == 0.0
+    assert np.all(np.diff(v) <= 1e-15)
+
+
+def test_cone_upright_volume_is_the_frustum():
+    cone = RetentionModel([0.0, 0.08], [0.02, 0.04])
+    frustum = math.pi / 3 * 0.08 * (0.02**2 + 0.02 * 0.04 + 0.04**2)
+    assert cone.full_m3 == pytest.approx(frustum, rel=1e-4)
+
+
+def test_poured_is_zero_before_onset_and_the_source_when_on_its_side():
+    src = 200e-6
+    assert CYL.poured_m3(src, 0.3) == 0.0  # still holds more than 200 ml
+    assert CYL.poured_m3(src, math.pi / 2) == pytest.approx(src)
+
+
+def test_bad_profiles_are_refused():
+    for z, r in (([0.0], [0.04]), ([0.0, 0.05, 0.04], [0.04] * 3), ([0.01, 0.1], [0.04, 0.04]),
+                 ([0.0, 0.1], [0.04, -0.01])):
+        with pytest.raises(ConfigError):
+            RetentionModel(z, r)
+
+
+# ---------------------------------------------------------------------- synthetic trials
+
+
+def _trial(rng, source_n, rate, bias_gain):
+    """A pour-shaped trial: 2 s still, tilt ramp, hold, return; ``ee_fz`` off by a tilt-dependent bias."""
+    n = 1500
+    t = np.arange(n) * 0.01
+    tilt = np.clip((t - 2.0) * rate, 0.0, 1.3)
+    tilt[t > 12.0] = np.maximum(0.0, 1.3 - (t[t > 12.0] - 12.0) * 1.0)
+    state = np.where(t < 2.0, 0, np.where(t <= 12.0, 2, 3))
+    max_tilt = np.maximum.accumulate(tilt)
+    poured = np.asarray(CYL.poured_m3(source_n / N_TO_M3, max_tilt)) * N_TO_M3
+    afz = poured + bias_gain * np.sin(tilt) + 0.003 * rng.normal(size=n)
+    return {"wrist_pos": 1.8 + tilt, "wrist_vel": np.gradient(tilt, t), "ee_fz": -afz,
+            schema.STATE: state.astype(float), schema.TARGET: poured}
+
+
+def _arrays(n_trials, seed=0):
+    rng = np.random.default_rng(seed)
+    xs, ys = [], []
+    for _ in range(n_trials):
+        src = rng.uniform(2.0, 3.4)
+        tr = _trial(rng, src, rng.uniform(0.1, 0.3), 0.08)
+        xs.append(trial_features(tr, src, CYL))
+        ys.append(tr[schema.TARGET])
+    return np.concatenate(xs), np.concatenate(ys)
+
+
+@pytest.fixture(scope="module")
+def trained():
+    train, val = _arrays(12, 0), _arrays(3, 1)
+    est, rec = fit_hybrid(train, val, HybridTrainConfig(epochs=15, hidden=16), seed=3)
+    return est, rec, val
+
+
+def test_features_follow_the_wrist_from_its_rest_angle():
+    rng = np.random.default_rng(0)
+    tr = _trial(rng, 2.5, 0.2, 0.0)
+    x = trial_features(tr, 2.5, CYL)
+    assert x.shape == (1500, len(FEATURES))
+    assert np.allclose(x[:200, 1], 0.0) and x[:, 3].max() == pytest.approx(1.3)
+    np.testing.assert_allclose(x[:, 0], -tr["ee_fz"])
+    assert np.all(np.diff(x[:, 5]) >= 0)  # what must have left never decreases
+
+
+def test_training_learns_the_correction(trained):
+    est, rec, (xv, yv) = trained
+    afz_mse = float(np.mean((xv[:, 0] - yv) ** 2))
+    mse = float(np.mean((est.predict(xv) - yv) ** 2))
+    assert mse < 0.2 * afz_mse
+    assert rec["val_loss_n2"] == pytest.approx(mse, rel=1e-3)
+
+
+def test_zero_correction_is_analytical_fz(trained):
+    est, _, (xv, _) = trained
+    w = {k: np.array(v) for k, v in est.weights.items()}
+    w["out.weight"][:] = 0.0
+    w["out.bias"][:] = 0.0
+    zero = HybridEstimator(est.arch, est.normalizer, w, est.residual_std)
+    np.testing.assert_array_equal(zero.predict(xv[:50]), xv[:50, 0])
+    assert zero.predict_one(xv[7]) == xv[7, 0]
+
+
+def test_predict_one_equals_predict(trained):
+    est, _, (xv, _) = trained
+    np.testing.assert_allclose([est.predict_one(x) for x in xv[::97]], est.predict(xv[::97]), atol=1e-12)
+
+
+def test_checkpoint_round_trips_through_safetensors(trained, tmp_path):
+    est, _, (xv, _) = trained
+    est.info.update({"seed": 3, "arm": "gen3"})
+    save_hybrid(est, tmp_path / "hybrid")
+    back = load_hybrid(tmp_path / "hybrid")
+    np.testing.assert_array_equal(back.predict(xv), est.predict(xv))
+    assert back.info["seed"] == 3 and back.arch == est.arch
+    assert (tmp_path / "hybrid" / "model.safetensors").read_bytes()[:8] != b"\x80\x04"  # not a pickle
+
+
+@pytest.mark.parametrize("field, value, needle", [
+    ("residual_std", -1.0, "'residual_std'"),
+    ("features", ["a"], "'features'"),
+    ("kind", "tactile", "'kind'"),
+    ("param_count", 3, "'param_count'"),
+    ("architecture", {"hidden": 0, "layers": 2}, "'architecture.hidden'"),
+    ("normalization", {"mean": [0.0], "std": [1.0]}, "'normalization.mean'"),
+])
+def test_broken_config_fields_are_one_clear_error(trained, tmp_path, field, value, needle):
+    est, _, _ = trained
+    d = save_hybrid(est, tmp_path / "hybrid")
+    cfg = json.loads((d / "config.json").read_text())
+    cfg[field] = value
+    (d / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError) as exc:
+        load_hybrid(d)
+    assert needle in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_weights_from_another_checkpoint_are_refused(trained, tmp_path):
+    est, _, _ = trained
+    d = save_hybrid(est, tmp_path / "hybrid")
+    w = {k: np.array(v) for k, v in est.weights.items()}
+    w["out.bias"][:] += 1.0
+    other = save_hybrid(HybridEstimator(est.arch, est.normalizer, w, est.residual_std), tmp_path / "other")
+    (d / "model.safetensors").write_bytes((other / "model.safetensors").read_bytes())
+    with pytest.raises(CheckpointError, match="SHA-256"):
+        load_hybrid(d)
+
+
+def test_models_folder_reads_the_hybrid_checkpoint(trained, tmp_path):
+    from pourfeel.estimators.checkpoint import ModelsFolder
+
+    est, _, _ = trained
+    save_hybrid(est, tmp_path / "hybrid")
+    folder = ModelsFolder(tmp_path)
+    assert list(folder) == ["hybrid"]
+    assert isinstance(folder["hybrid"], HybridEstimator)
+
+
+# ------------------------------------------------------------------- in a simulated pour
+
+
+@pytest.fixture(scope="module")
+def zero_estimator(trained):
+    est, _, _ = trained
+    w = {k: np.array(v) for k, v in est.weights.items()}
+    w["out.weight"][:] = 0.0
+    w["out.bias"][:] = 0.0
+    return HybridEstimator(est.arch, est.normalizer, w, est.residual_std)
+
+
+def test_zero_correction_reads_as_analytical_fz_tick_by_tick(zero_estimator):
+    from pourfeel.control.feedback import AnalyticalFzFeedback
+    from pourfeel.control.hybrid import HybridFeedback
+    from pourfeel.estimators.hybrid import outflow_model
+    from pourfeel.kinematics import EndEffectorWrench
+    from pourfeel.sim.world import SimCell, SimRobot, WorldConfig
+
+    cell = SimCell(WorldConfig(), source_ml=220.0, seed=1, tactile=False)
+    robot = SimRobot(cell)
+    wrench = EndEffectorWrench(cell.nominal).wrench
+    hyb = HybridFeedback(zero_estimator, wrench, outflow_model(cell.config), 2.2)
+    afz = AnalyticalFzFeedback(wrench)
+    cell.go_to_pour_pose()
+    for fb in (hyb, afz):
+        fb.reset()
+    for k in range(250):
+        if k == 20:
+            hyb.start_baseline(); afz.start_baseline()
+        if k == 120:
+            hyb.freeze_baseline(); afz.freeze_baseline()
+        snap = robot.read()
+        a, b = hyb.update(snap), afz.update(snap)
+        assert a.ok == b.ok and a.t == b.t
+        if a.ok:
+            assert a.value_n == b.value_n
+        robot.command_wrist_velocity(0.3 if k > 120 else 0.0)
+        robot.tick()
+    assert hyb.baseline_frozen
+
+
+def test_logged_pour_with_hybrid_feedback_matches_the_offline_features(trained):
+    """The feedback's online readings are what the estimator gives on the logged trial's rows."""
+    from pourfeel.estimators.hybrid import outflow_model
+    from pourfeel.pour import closed_loop_pour
+
+    est, _, _ = trained
+    res = closed_loop_pour(source_ml=220.0, target_ml=60.0, speed_mlps=45.0, feedback="hybrid",
+                           models={"hybrid": est}, seed=2, log=True)
+    assert res.outcome in ("target_reached", "source_empty", "max_tilt")
+    tab = res.table
+    online = np.asarray(tab["feedback_n"], dtype=float)
+    x = trial_features(tab, 220.0 * N_TO_M3 * 1e-6, outflow_model())
+    offline = est.predict(x)
+    live = np.isfinite(online) & np.isfinite(offline)
+    assert live.sum() > 300
+    assert np.all(np.isfinite(online[np.asarray(tab[schema.STATE]) == 2]))
+    np.testing.assert_allclose(online[live], offline[live], atol=2e-3)
+
+
+def test_hybrid_feedback_needs_the_source_volume(trained):
+    from pourfeel.pour import make_feedback
+    from pourfeel.sim.world import SimCell, WorldConfig
+
+    cell = SimCell(WorldConfig(), source_ml=220.0, seed=0, tactile=False)
+    with pytest.raises(ConfigError, match="source volume"):
+        make_feedback("hybrid", cell, {"hybrid": trained[0]})
