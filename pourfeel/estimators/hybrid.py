@@ -63,14 +63,26 @@ N_TO_M3 = ml_to_newton(1.0) * 1e6
 
 @dataclass(frozen=True)
 class HybridArch(Params):
-    """Sizes of the correction network: ``len(FEATURES)`` -> ``layers`` x ``hidden`` tanh -> 1."""
+    """The correction network: its inputs (a subset of :data:`FEATURES`) -> ``layers`` x ``hidden`` tanh -> 1."""
 
     hidden: int = param(32, lo=1, hi=1024, doc="width of each hidden layer")
     layers: int = param(2, lo=1, hi=4, doc="hidden layers")
+    inputs: str = param(",".join(FEATURES), doc="comma-separated inputs of the correction, in FEATURES order")
+
+    def validate(self) -> None:
+        names = self.input_names
+        bad = [n for n in names if n not in FEATURES]
+        if not names or bad or len(set(names)) != len(names) or list(names) != sorted(names, key=FEATURES.index):
+            raise ConfigError(f"hybrid inputs {self.inputs!r} must be distinct names among {list(FEATURES)}, "
+                              "in that order")
+
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        return tuple(n.strip() for n in self.inputs.split(",") if n.strip())
 
     def param_shapes(self) -> dict[str, tuple[int, ...]]:
         shapes: dict[str, tuple[int, ...]] = {}
-        w = len(FEATURES)
+        w = len(self.input_names)
         for i in range(self.layers):
             shapes[f"l{i}.weight"] = (self.hidden, w)
             shapes[f"l{i}.bias"] = (self.hidden,)
@@ -82,8 +94,8 @@ class HybridArch(Params):
     def param_count(self) -> int:
         return sum(math.prod(s) for s in self.param_shapes().values())
 
-    def to_json(self) -> dict[str, int]:
-        return {"hidden": self.hidden, "layers": self.layers}
+    def to_json(self) -> dict[str, Any]:
+        return {"hidden": self.hidden, "layers": self.layers, "inputs": self.inputs}
 
 
 @dataclass(frozen=True)
@@ -97,6 +109,7 @@ class HybridTrainConfig(Params):
     row_stride: int = param(1, lo=1, hi=100, unit="rows", doc="train on every k-th row of each trial (1: all)")
     hidden: int = param(32, lo=1, hi=1024, doc="width of each hidden layer")
     layers: int = param(2, lo=1, hi=4, doc="hidden layers")
+    inputs: str = param(",".join(FEATURES), doc="comma-separated inputs of the correction, in FEATURES order")
 
     def to_json(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -154,8 +167,9 @@ class HybridEstimator:
 
     def __init__(self, arch: HybridArch, normalizer: Normalizer, weights: Mapping[str, Any],
                  residual_std: float = 1.0, info: Mapping[str, Any] | None = None):
-        if normalizer.dim != len(FEATURES):
-            raise ConfigError(f"hybrid normaliser has {normalizer.dim} features, the network reads {len(FEATURES)}")
+        self._cols = np.array([FEATURES.index(n) for n in arch.input_names], dtype=np.intp)
+        if normalizer.dim != self._cols.shape[0]:
+            raise ConfigError(f"hybrid normaliser has {normalizer.dim} features, the network reads {self._cols.shape[0]}")
         if not (math.isfinite(residual_std) and residual_std > 0):
             raise ConfigError(f"hybrid residual_std must be finite and > 0, got {residual_std}")
         shapes = arch.param_shapes()
@@ -188,7 +202,7 @@ class HybridEstimator:
 
     def correction(self, x: np.ndarray) -> np.ndarray:
         """The learned correction [N], shape ``(n,)``, for raw features ``(n, d)``."""
-        h = (np.asarray(x, dtype=np.float64) - self._mean) / self._std
+        h = (np.asarray(x, dtype=np.float64)[:, self._cols] - self._mean) / self._std
         for w, b in self._layers:
             h = np.tanh(h @ w.T + b)
         return (h @ self._wo + self._bo) * self.residual_std
@@ -202,7 +216,7 @@ class HybridEstimator:
 
     def predict_one(self, x: np.ndarray) -> float:
         """Poured weight [N] from one feature vector of shape ``(len(FEATURES),)`` (the 100 Hz path)."""
-        h = (np.asarray(x, dtype=np.float64) - self._mean) / self._std
+        h = (np.asarray(x, dtype=np.float64)[self._cols] - self._mean) / self._std
         for w, b in self._layers:
             h = np.tanh(w @ h + b)
         return float(x[0]) + (float(self._wo @ h) + self._bo) * self.residual_std
@@ -245,13 +259,14 @@ def fit_hybrid(train: tuple[np.ndarray, np.ndarray], val: tuple[np.ndarray, np.n
     xv, yv = (np.asarray(a, dtype=np.float64) for a in val)
     if x.shape[0] == 0 or xv.shape[0] == 0:
         raise DatasetError(f"hybrid training needs rows in both sets; got {x.shape[0]} training and {xv.shape[0]} validation rows")
-    norm = Normalizer.fit(x)
+    arch = HybridArch(hidden=cfg.hidden, layers=cfg.layers, inputs=cfg.inputs)
+    cols = [FEATURES.index(n) for n in arch.input_names]
+    norm = Normalizer.fit(x[:, cols])
     r = y - x[:, 0]
     r_std = float(r.std()) if float(r.std()) > Normalizer.MIN_STD else 1.0
-    arch = HybridArch(hidden=cfg.hidden, layers=cfg.layers)
     g = torch.Generator().manual_seed(int(seed) & 0x7FFFFFFFFFFFFFFF)
     mods: list[Any] = []
-    w = len(FEATURES)
+    w = len(cols)
     for _ in range(arch.layers):
         mods += [torch.nn.Linear(w, arch.hidden), torch.nn.Tanh()]
         w = arch.hidden
@@ -266,9 +281,9 @@ def fit_hybrid(train: tuple[np.ndarray, np.ndarray], val: tuple[np.ndarray, np.n
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     try:
-        z = torch.tensor(norm.apply(x), dtype=torch.float32)
+        z = torch.tensor(norm.apply(x[:, cols]), dtype=torch.float32)
         t = torch.tensor(r / r_std, dtype=torch.float32)
-        zv = torch.tensor(norm.apply(xv), dtype=torch.float32)
+        zv = torch.tensor(norm.apply(xv[:, cols]), dtype=torch.float32)
         rv = (yv - xv[:, 0]) / r_std
         opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
         sched = torch.optim.lr_scheduler.StepLR(opt, cfg.lr_step_epochs, 0.5)
@@ -363,7 +378,7 @@ def save_hybrid(est: HybridEstimator, directory: str | Path) -> Path:
     weights = safetensors.numpy.save(tensors, metadata={"format": FORMAT, "format_version": str(FORMAT_VERSION),
                                                         "kind": KIND})
     cfg = {
-        "format": FORMAT, "format_version": FORMAT_VERSION, "kind": KIND, "features": list(FEATURES),
+        "format": FORMAT, "format_version": FORMAT_VERSION, "kind": KIND, "features": list(est.arch.input_names),
         "normalization": est.normalizer.to_json(), "residual_std": est.residual_std,
         "architecture": est.arch.to_json(), "param_count": est.arch.param_count(),
         "weights_sha256": hashlib.sha256(weights).hexdigest(), "training": dict(est.info),
@@ -422,13 +437,14 @@ def load_hybrid(directory: str | Path) -> HybridEstimator:
                               f"reads 1..{FORMAT_VERSION})")
     f.obj(cfg, "", _TOP, ("training",))
     f.string(cfg["kind"], "kind", [KIND])
-    feats = cfg["features"]
-    if feats != list(FEATURES):
-        f.wrong("features", feats, f"exactly {list(FEATURES)}")
     arch = f.params(cfg["architecture"], "architecture", HybridArch, required=True)
+    feats = cfg["features"]
+    if feats != list(arch.input_names):
+        f.wrong("features", feats, f"the architecture's inputs {list(arch.input_names)}")
+    d_in = len(arch.input_names)
     norm = f.obj(cfg["normalization"], "normalization", ["mean", "std"])
-    mean = f.numbers(norm["mean"], "normalization.mean", len(FEATURES))
-    std = f.numbers(norm["std"], "normalization.std", len(FEATURES), positive=True)
+    mean = f.numbers(norm["mean"], "normalization.mean", d_in)
+    std = f.numbers(norm["std"], "normalization.std", d_in, positive=True)
     r_std = f.number(cfg["residual_std"], "residual_std", positive=True)
     n = arch.param_count()
     if f.integer(cfg["param_count"], "param_count", 0) != n:

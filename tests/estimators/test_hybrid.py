@@ -146,7 +146,8 @@ def test_checkpoint_round_trips_through_safetensors(trained, tmp_path):
     ("features", ["a"], "'features'"),
     ("kind", "tactile", "'kind'"),
     ("param_count", 3, "'param_count'"),
-    ("architecture", {"hidden": 0, "layers": 2}, "'architecture.hidden'"),
+    ("architecture", {"hidden": 0, "layers": 2, "inputs": "analytical_fz_n"}, "'architecture.hidden'"),
+    ("architecture", {"hidden": 8, "layers": 2, "inputs": "tilt_rad,analytical_fz_n"}, "'architecture'"),
     ("normalization", {"mean": [0.0], "std": [1.0]}, "'normalization.mean'"),
 ])
 def test_broken_config_fields_are_one_clear_error(trained, tmp_path, field, value, needle):
@@ -249,3 +250,22 @@ def test_hybrid_feedback_needs_the_source_volume(trained):
     cell = SimCell(WorldConfig(), source_ml=220.0, seed=0, tactile=False)
     with pytest.raises(ConfigError, match="source volume"):
         make_feedback("hybrid", cell, {"hybrid": trained[0]})
+
+
+# ------------------------------------------------------------------------ pourfeel train
+
+
+def test_train_all_trains_the_hybrid_source_and_keeps_it_when_unchanged(tmp_path):
+    from pourfeel.data.campaign import CampaignParams, run_campaign
+    from pourfeel.estimators.checkpoint import ModelsFolder
+    from pourfeel.estimators.pipeline import KINDS, train_all
+    from tests.data.fake_trials import fake_run_trial
+
+    assert "hybrid" in KINDS  # trained by default
+    run_campaign(tmp_path / "ds", CampaignParams(trials=6), fake_run_trial, workers=1, progress=False)
+    first = train_all(tmp_path / "ds", tmp_path / "models", ["hybrid"], progress=False)
+    assert first["estimators"]["hybrid"]["reused"] is False
+    est = ModelsFolder(tmp_path / "models")["hybrid"]
+    assert isinstance(est, HybridEstimator) and est.info["split"]["test"]
+    again = train_all(tmp_path / "ds", tmp_path / "models", ["hybrid"], progress=False)
+    assert again["estimators"]["hybrid"]["reused"] is True
