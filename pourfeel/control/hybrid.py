@@ -17,7 +17,7 @@ import numpy as np
 
 from pourfeel.control.feedback import FeedbackReading, WrenchFn, _TorqueWrench
 from pourfeel.errors import ConfigError, PourfeelError
-from pourfeel.estimators.hybrid import FEATURES, N_TO_M3
+from pourfeel.estimators.hybrid import FEATURES, N_TO_M3, yaw_invariants
 from pourfeel.estimators.outflow import RetentionModel
 from pourfeel.robot.base import WRIST_JOINT, SensorSnapshot
 
@@ -89,11 +89,13 @@ class HybridFeedback:
         if abs(tilt) > self._max_tilt:
             self._max_tilt = abs(tilt)
         x = self._x
+        d = w.wrench - w.base
         x[0] = float(w.base[2]) - float(w.wrench[2])
         x[1] = tilt
         x[2] = float(snapshot.dq[WRIST_JOINT])
         x[3] = self._max_tilt
         x[4] = self.source_n
         x[5] = float(self.retention.poured_m3(self.source_n / N_TO_M3, self._max_tilt)) * N_TO_M3
+        x[6:11] = yaw_invariants(float(d[0]), float(d[1]), float(d[3]), float(d[4]), float(d[5]))
         v = float(self.estimator.predict_one(x))
         return FeedbackReading(w.t, v, math.isfinite(v))

@@ -54,8 +54,10 @@ from pourfeel.estimators.outflow import RetentionModel
 from pourfeel.units import ml_to_newton
 
 KIND = "hybrid"
-FEATURES: tuple[str, ...] = ("analytical_fz_n", "tilt_rad", "wrist_vel", "max_tilt_rad", "source_n", "outflow_n")
-"""The hybrid estimator's inputs, in network order (see the module docstring)."""
+FEATURES: tuple[str, ...] = ("analytical_fz_n", "tilt_rad", "wrist_vel", "max_tilt_rad", "source_n", "outflow_n",
+                              "force_h_sq", "moment_h_sq", "moment_z", "force_dot_moment_h", "force_cross_moment_h")
+"""Every input the hybrid estimator can read, in network order (see the module docstring); a
+checkpoint records the subset its correction uses (``architecture.inputs``)."""
 
 N_TO_M3 = ml_to_newton(1.0) * 1e6
 """Newtons of water per cubic metre (the project's one density and g)."""
@@ -144,8 +146,16 @@ def trial_features(trial: Any, source_n: float, retention: RetentionModel) -> np
     tilt = wrist - float(np.mean(wrist[:first]))
     max_tilt = np.maximum.accumulate(np.abs(tilt))
     outflow = np.asarray(retention.poured_m3(source_n / N_TO_M3, max_tilt)) * N_TO_M3
+    fx, fy, tx, ty = (column(trial, c) for c in ("ee_fx", "ee_fy", "ee_tx", "ee_ty"))
     return np.stack([-column(trial, "ee_fz"), tilt, column(trial, "wrist_vel"), max_tilt,
-                     np.full(n, float(source_n)), outflow], axis=1)
+                     np.full(n, float(source_n)), outflow, *yaw_invariants(fx, fy, tx, ty, column(trial, "ee_tz"))],
+                    axis=1)
+
+
+def yaw_invariants(fx: Any, fy: Any, tx: Any, ty: Any, tz: Any) -> tuple[Any, ...]:
+    """What of a baseline-subtracted base-frame wrench does not change when the arm turns about
+    the vertical: |F_h|^2, |T_h|^2, Tz, F_h . T_h and (F_h x T_h)_z [N^2, N^2 m^2, N m, N^2 m, N^2 m]."""
+    return (fx * fx + fy * fy, tx * tx + ty * ty, tz, fx * tx + fy * ty, fx * ty - fy * tx)
 
 
 # ------------------------------------------------------------------------------ estimator
@@ -230,7 +240,7 @@ class HybridEstimator:
 
 def gather(ds: Any, indices: Sequence[int], retention: RetentionModel) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Per-trial features and targets of dataset ``ds``'s trials ``indices`` (non-finite rows dropped)."""
-    cols = ["wrist_pos", "wrist_vel", "ee_fz", schema.STATE, schema.TARGET]
+    cols = ["wrist_pos", "wrist_vel", *schema.EE_WRENCH, schema.STATE, schema.TARGET]
     recs = {r.index: r for r in ds.trials()}
     xs, ys = [], []
     for i in indices:

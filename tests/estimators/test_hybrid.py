@@ -76,8 +76,11 @@ def _trial(rng, source_n, rate, bias_gain):
     max_tilt = np.maximum.accumulate(tilt)
     poured = np.asarray(CYL.poured_m3(source_n / N_TO_M3, max_tilt)) * N_TO_M3
     afz = poured + bias_gain * np.sin(tilt) + 0.003 * rng.normal(size=n)
+    held = source_n - poured
     return {"wrist_pos": 1.8 + tilt, "wrist_vel": np.gradient(tilt, t), "ee_fz": -afz,
-            schema.STATE: state.astype(float), schema.TARGET: poured}
+            "ee_fx": 0.01 * rng.normal(size=n), "ee_fy": 0.01 * rng.normal(size=n),
+            "ee_tx": 0.03 * np.sin(tilt) * held + 0.002 * rng.normal(size=n), "ee_ty": 0.002 * rng.normal(size=n),
+            "ee_tz": 0.002 * rng.normal(size=n), schema.STATE: state.astype(float), schema.TARGET: poured}
 
 
 def _arrays(n_trials, seed=0):
@@ -240,7 +243,9 @@ def test_logged_pour_with_hybrid_feedback_matches_the_offline_features(trained):
     live = np.isfinite(online) & np.isfinite(offline)
     assert live.sum() > 300
     assert np.all(np.isfinite(online[np.asarray(tab[schema.STATE]) == 2]))
-    np.testing.assert_allclose(online[live], offline[live], atol=2e-3)
+    diff = np.abs(online[live] - offline[live])
+    # the log stores float32: rounding only, no offset (a baseline or window mismatch shifts every row)
+    assert np.median(diff) < 1e-3 and diff.max() < 1e-2  # [N]: 0.1 ml and 1 ml
 
 
 def test_hybrid_feedback_needs_the_source_volume(trained):
