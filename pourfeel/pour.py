@@ -136,12 +136,10 @@ def check_feedback_for_arm(kind: str, world: WorldConfig) -> None:
                           f"{list(feedbacks_for(world))}")
 
 
-def make_feedback(kind: str, cell: SimCell, models: dict | None = None,
-                  source_ml: float | None = None) -> WeightFeedback:
+def make_feedback(kind: str, cell: SimCell, models: dict | None = None) -> WeightFeedback:
     """The poured-weight feedback source ``kind`` (one of :data:`FEEDBACKS`) for this cell.
 
-    Analytical Fz and the learned estimators use the *nominal* model's Jacobian. ``source_ml``
-    is the pour request's source volume, which the ``hybrid`` source needs.
+    Analytical Fz and the learned estimators use the *nominal* model's Jacobian.
     """
     if kind not in FEEDBACKS:
         raise ConfigError(f"unknown feedback {kind!r}; valid feedback sources are {list(FEEDBACKS)}")
@@ -164,11 +162,8 @@ def make_feedback(kind: str, cell: SimCell, models: dict | None = None,
                           f"{cell.config.arm.name} arm; use models trained with --arm {cell.config.arm.name}")
     if kind == "hybrid":
         from pourfeel.control.hybrid import HybridFeedback
-        from pourfeel.estimators.hybrid import outflow_model
 
-        if source_ml is None:
-            raise ConfigError("the hybrid feedback needs the pour request's source volume (source_ml)")
-        return HybridFeedback(est, wrench, outflow_model(cell.config), ml_to_newton(source_ml))
+        return HybridFeedback(est, wrench)
     cols = {"tactile": schema.TACTILE_FEATURES, "proprioceptive": schema.PROPRIOCEPTIVE_FEATURES,
             "multimodal": schema.MULTIMODAL_FEATURES}[kind]
     return LearnedFeedback(est.predict_one, FeatureBuilder(list(cols), wrench_fn=wrench), name=kind)
@@ -233,7 +228,7 @@ def closed_loop_pour(
     tactile = feedback in ("tactile", "multimodal") or log or record
     cell = SimCell(world, source_ml=source_ml, location=location, grasp=grasp, seed=seed, tactile=tactile)
     check_pour_request(source_ml, target_ml, cell.receiver_capacity_ml, speed_mlps=speed_mlps)
-    fb = make_feedback(feedback, cell, models, source_ml=source_ml)
+    fb = make_feedback(feedback, cell, models)
     cp = controller or ControllerParams()
     gains = cp.pid
     changes = {k: v for k, v in (("kp", kp), ("ki", ki), ("kd", kd)) if v is not None}

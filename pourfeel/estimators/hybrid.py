@@ -6,9 +6,12 @@ at locations and grasps the campaign never visited. Its estimate is::
     poured = afz + s * net(normalised inputs)
 
 with ``afz`` the Analytical Fz poured weight (``Fz_baseline - Fz`` of ``J^{+T} tau``) and ``net``
-a small tanh MLP trained on the campaign's ``gt_poured_n - afz``. With the output layer zeroed the
-estimate is exactly Analytical Fz. Every input is one a robot has at pour time and none depends
-on where the receiver stands or how high the cup is held:
+a small tanh MLP trained on the campaign's ``gt_poured_n - afz``: a model of the Analytical Fz's
+own error (the wrist's friction and torque ripple, the moving liquid's moment leaking into Fz,
+the arm's dynamics), which depends on how far and how fast the wrist turns, not on how much has
+been poured. With the output layer zeroed the estimate is exactly Analytical Fz. Every input is
+one a robot has at pour time and none depends on where the receiver stands or how high the cup
+is held:
 
 ================  ==========================================================================  ======
 input             what                                                                        unit
@@ -16,16 +19,16 @@ input             what                                                          
 analytical_fz_n   Analytical Fz poured weight (vertical force: the same at any pose)           N
 tilt_rad          wrist rotation since the baseline (the cup's tilt; not the absolute angle)   rad
 wrist_vel         wrist velocity                                                              rad/s
-max_tilt_rad      the largest ``|tilt_rad|`` so far in this pour                              rad
-source_n          the weight of the source water the pour request states                      N
-outflow_n         what must have left at ``max_tilt_rad``: source minus what the cup retains,  N
-                  from the estimator's own model of the container profile
-                  (:mod:`pourfeel.estimators.outflow`)
 ================  ==========================================================================  ======
 
-The joint angles and the base-frame moments that the Proprioceptive estimator reads are left out
-on purpose: at one trained location they never change, so a network would learn them as constants
-and go wrong wherever they differ.
+Left out on purpose, by measurement (see ``docs/hybrid.md``): the absolute joint angles and the
+base-frame moments and horizontal forces the Proprioceptive estimator reads (at one trained
+location they never change, so a network learns them as constants and goes wrong wherever they
+differ; even their yaw-invariant combinations depend on the grasp height), and an outflow model of
+the cup (what must have left at the largest tilt so far, from the container profile and the
+requested source volume): it helps offline on the campaign's F/T-fed pours, but a prior that ties
+the poured weight to the tilt history is learned under the campaign's controller and biases the
+estimate once the estimate itself drives the tilt.
 
 Saved like the paper's estimators, as ``<models>/hybrid/model.safetensors`` + ``config.json``
 (format ``pourfeel-estimator``, kind ``hybrid``); :func:`load_hybrid` checks every field and every
@@ -50,17 +53,11 @@ from pourfeel.config import Params, json_safe, param
 from pourfeel.data import schema
 from pourfeel.errors import CheckpointError, ConfigError, DatasetError, PourfeelError
 from pourfeel.estimators.features import Normalizer, column
-from pourfeel.estimators.outflow import RetentionModel
-from pourfeel.units import ml_to_newton
 
 KIND = "hybrid"
-FEATURES: tuple[str, ...] = ("analytical_fz_n", "tilt_rad", "wrist_vel", "max_tilt_rad", "source_n", "outflow_n",
-                              "force_h_sq", "moment_h_sq", "moment_z", "force_dot_moment_h", "force_cross_moment_h")
-"""Every input the hybrid estimator can read, in network order (see the module docstring); a
-checkpoint records the subset its correction uses (``architecture.inputs``)."""
-
-N_TO_M3 = ml_to_newton(1.0) * 1e6
-"""Newtons of water per cubic metre (the project's one density and g)."""
+FEATURES: tuple[str, ...] = ("analytical_fz_n", "tilt_rad", "wrist_vel")
+"""The hybrid estimator's inputs, in network order (see the module docstring); a checkpoint
+records the ones its correction reads (``architecture.inputs``, all of them by default)."""
 
 
 @dataclass(frozen=True)
@@ -120,21 +117,11 @@ class HybridTrainConfig(Params):
 # ------------------------------------------------------------------------------- features
 
 
-def outflow_model(world: Any = None) -> RetentionModel:
-    """The estimator's outflow model of the world's source container (default world's if None)."""
-    if world is None:
-        from pourfeel.sim.world import WorldConfig
-
-        world = WorldConfig()
-    return RetentionModel.from_container(world.source_container)
-
-
-def trial_features(trial: Any, source_n: float, retention: RetentionModel) -> np.ndarray:
+def trial_features(trial: Any) -> np.ndarray:
     """The inputs of every row of a logged trial, shape ``(n, len(FEATURES))``, as online.
 
     The tilt is the wrist angle minus its mean over the rows before the tilt starts (the wrist is
-    still there, as during the baseline); rows are those the logger wrote (from the end of the
-    baseline on), so the running maximum starts from the still wrist.
+    still there, as during the baseline).
     """
     wrist = column(trial, "wrist_pos")
     n = wrist.shape[0]
@@ -144,18 +131,7 @@ def trial_features(trial: Any, source_n: float, retention: RetentionModel) -> np
     if first == 0:
         raise DatasetError("trial has no row before the tilt to take the wrist's rest angle from")
     tilt = wrist - float(np.mean(wrist[:first]))
-    max_tilt = np.maximum.accumulate(np.abs(tilt))
-    outflow = np.asarray(retention.poured_m3(source_n / N_TO_M3, max_tilt)) * N_TO_M3
-    fx, fy, tx, ty = (column(trial, c) for c in ("ee_fx", "ee_fy", "ee_tx", "ee_ty"))
-    return np.stack([-column(trial, "ee_fz"), tilt, column(trial, "wrist_vel"), max_tilt,
-                     np.full(n, float(source_n)), outflow, *yaw_invariants(fx, fy, tx, ty, column(trial, "ee_tz"))],
-                    axis=1)
-
-
-def yaw_invariants(fx: Any, fy: Any, tx: Any, ty: Any, tz: Any) -> tuple[Any, ...]:
-    """What of a baseline-subtracted base-frame wrench does not change when the arm turns about
-    the vertical: |F_h|^2, |T_h|^2, Tz, F_h . T_h and (F_h x T_h)_z [N^2, N^2 m^2, N m, N^2 m, N^2 m]."""
-    return (fx * fx + fy * fy, tx * tx + ty * ty, tz, fx * tx + fy * ty, fx * ty - fy * tx)
+    return np.stack([-column(trial, "ee_fz"), tilt, column(trial, "wrist_vel")], axis=1)
 
 
 # ------------------------------------------------------------------------------ estimator
@@ -238,17 +214,13 @@ class HybridEstimator:
 # ------------------------------------------------------------------------------- training
 
 
-def gather(ds: Any, indices: Sequence[int], retention: RetentionModel) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def gather(ds: Any, indices: Sequence[int]) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Per-trial features and targets of dataset ``ds``'s trials ``indices`` (non-finite rows dropped)."""
-    cols = ["wrist_pos", "wrist_vel", *schema.EE_WRENCH, schema.STATE, schema.TARGET]
-    recs = {r.index: r for r in ds.trials()}
+    cols = ["wrist_pos", "wrist_vel", "ee_fz", schema.STATE, schema.TARGET]
     xs, ys = [], []
     for i in indices:
         tab = ds.read_trial(i, cols)
-        src = recs[i].params.get("source_n")
-        if src is None:
-            src = ml_to_newton(float(recs[i].params["source_ml"]))
-        x = trial_features(tab, float(src), retention)
+        x = trial_features(tab)
         y = column(tab, schema.TARGET)
         ok = np.isfinite(x).all(axis=1) & np.isfinite(y)
         xs.append(x[ok])
@@ -343,9 +315,8 @@ def train_hybrid(dataset_dir: str | Path, seed: int = 0, config: HybridTrainConf
                            "at least 3 (train / validation / test)")
     split = split_trials(indices, TrainConfig(), seed)
     world = (ds.info.config.get("world") or {}) if isinstance(ds.info.config, Mapping) else {}
-    retention = RetentionModel.from_container(_container_from_flat(world))
-    xs, ys = gather(ds, [int(i) for i in split.train], retention)
-    xv, yv = gather(ds, [int(i) for i in split.val], retention)
+    xs, ys = gather(ds, [int(i) for i in split.train])
+    xv, yv = gather(ds, [int(i) for i in split.val])
     k = cfg.row_stride
     est, rec = fit_hybrid((np.concatenate([a[::k] for a in xs]), np.concatenate([a[::k] for a in ys])),
                           (np.concatenate(xv), np.concatenate(yv)), cfg, seed)
@@ -355,23 +326,8 @@ def train_hybrid(dataset_dir: str | Path, seed: int = 0, config: HybridTrainConf
         "seed": int(seed), "hybrid_config": cfg.to_json(), "split": split.to_json(),
         "dataset_fingerprint": dataset_fingerprint, **rec, "torch_version": torch.__version__,
         "arm": str(world.get("arm.name", "gen3")) if isinstance(world, Mapping) else "gen3",
-        "container": {"z_m": [float(v) for v in retention.z_knots], "r_m": [float(v) for v in retention.r_knots]},
     })
     return est
-
-
-def _container_from_flat(flat: Mapping[str, Any]) -> Any:
-    """The dataset's recorded ``[source_container]`` (from its flat world record), else the default cup."""
-    from pourfeel.sim.container import ContainerParams
-
-    pre = "source_container."
-    given = {k[len(pre):]: v for k, v in flat.items() if isinstance(k, str) and k.startswith(pre)}
-    keys = ("inner_radius_m", "inner_height_m", "profile_z_m", "profile_r_m")
-    kw = {k: tuple(given[k]) if isinstance(given[k], list) else given[k] for k in keys if k in given}
-    try:
-        return ContainerParams(**kw)
-    except (PourfeelError, TypeError, ValueError) as exc:
-        raise DatasetError(f"the dataset's recorded source container is not valid ({exc})") from None
 
 
 # ---------------------------------------------------------------------------- checkpoints
@@ -381,7 +337,13 @@ def save_hybrid(est: HybridEstimator, directory: str | Path) -> Path:
     """Write ``est`` as ``directory/model.safetensors`` + ``config.json`` (atomically, weights first)."""
     import safetensors.numpy
 
-    from pourfeel.estimators.checkpoint import CONFIG_FILE, FORMAT, FORMAT_VERSION, WEIGHTS_FILE, _write_atomic
+    from pourfeel.estimators.checkpoint import (
+        CONFIG_FILE,
+        FORMAT,
+        FORMAT_VERSION,
+        WEIGHTS_FILE,
+        _write_atomic,
+    )
 
     d = Path(directory)
     tensors = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in est.weights.items()}
@@ -481,4 +443,4 @@ def load_hybrid(directory: str | Path) -> HybridEstimator:
 
 
 __all__ = ["FEATURES", "KIND", "HybridArch", "HybridEstimator", "HybridTrainConfig", "fit_hybrid", "gather",
-           "load_hybrid", "outflow_model", "save_hybrid", "train_hybrid", "trial_features"]
+           "load_hybrid", "save_hybrid", "train_hybrid", "trial_features"]

@@ -1,18 +1,16 @@
-"""The hybrid estimator: its outflow model, training, checkpoints and feedback source."""
+"""The hybrid estimator: training, checkpoints and its feedback source."""
 
 from __future__ import annotations
 
 import json
-import math
 
 import numpy as np
 import pytest
 
 from pourfeel.data import schema
-from pourfeel.errors import CheckpointError, ConfigError
+from pourfeel.errors import CheckpointError
 from pourfeel.estimators.hybrid import (
     FEATURES,
-    N_TO_M3,
     HybridEstimator,
     HybridTrainConfig,
     fit_hybrid,
@@ -20,76 +18,31 @@ from pourfeel.estimators.hybrid import (
     save_hybrid,
     trial_features,
 )
-from pourfeel.estimators.outflow import RetentionModel
-
-CYL = RetentionModel([0.0, 0.10], [0.04, 0.04])
-
-
-# ------------------------------------------------------------------------------- outflow
-
-
-@pytest.mark.parametrize("deg", [0.0, 10.0, 30.0, 45.0, 51.0])
-def test_cylinder_retention_matches_the_closed_form(deg):
-    # while the surface meets the side wall: V = pi R^2 (H - R tan(tilt))
-    t = math.radians(deg)
-    exact = math.pi * 0.04**2 * (0.10 - 0.04 * math.tan(t))
-    assert CYL.retained_m3(t) == pytest.approx(exact, rel=2e-4)
-
-
-def test_retention_is_full_upright_empty_on_its_side_and_never_rises():
-    tilts = np.linspace(-0.2, 2.0, 500)
-    v = CYL.retained_m3(tilts)
-    assert v[0] == pytest.approx(math.pi * 0.04**2 * 0.10, rel=1e-4)
-    assert CYL.retained_m3(math.pi / 2) == 0.0
-    assert np.all(np.diff(v) <= 1e-15)
-
-
-def test_cone_upright_volume_is_the_frustum():
-    cone = RetentionModel([0.0, 0.08], [0.02, 0.04])
-    frustum = math.pi / 3 * 0.08 * (0.02**2 + 0.02 * 0.04 + 0.04**2)
-    assert cone.full_m3 == pytest.approx(frustum, rel=1e-4)
-
-
-def test_poured_is_zero_before_onset_and_the_source_when_on_its_side():
-    src = 200e-6
-    assert CYL.poured_m3(src, 0.3) == 0.0  # still holds more than 200 ml
-    assert CYL.poured_m3(src, math.pi / 2) == pytest.approx(src)
-
-
-def test_bad_profiles_are_refused():
-    for z, r in (([0.0], [0.04]), ([0.0, 0.05, 0.04], [0.04] * 3), ([0.01, 0.1], [0.04, 0.04]),
-                 ([0.0, 0.1], [0.04, -0.01])):
-        with pytest.raises(ConfigError):
-            RetentionModel(z, r)
-
 
 # ---------------------------------------------------------------------- synthetic trials
 
 
-def _trial(rng, source_n, rate, bias_gain):
-    """A pour-shaped trial: 2 s still, tilt ramp, hold, return; ``ee_fz`` off by a tilt-dependent bias."""
+def _trial(rng, rate, bias_gain):
+    """A pour-shaped trial: 2 s still, tilt ramp, hold, return; ``ee_fz`` off by an error that
+    depends on the tilt and the wrist velocity (as friction and moment leakage do)."""
     n = 1500
     t = np.arange(n) * 0.01
     tilt = np.clip((t - 2.0) * rate, 0.0, 1.3)
     tilt[t > 12.0] = np.maximum(0.0, 1.3 - (t[t > 12.0] - 12.0) * 1.0)
     state = np.where(t < 2.0, 0, np.where(t <= 12.0, 2, 3))
-    max_tilt = np.maximum.accumulate(tilt)
-    poured = np.asarray(CYL.poured_m3(source_n / N_TO_M3, max_tilt)) * N_TO_M3
-    afz = poured + bias_gain * np.sin(tilt) + 0.003 * rng.normal(size=n)
-    held = source_n - poured
-    return {"wrist_pos": 1.8 + tilt, "wrist_vel": np.gradient(tilt, t), "ee_fz": -afz,
-            "ee_fx": 0.01 * rng.normal(size=n), "ee_fy": 0.01 * rng.normal(size=n),
-            "ee_tx": 0.03 * np.sin(tilt) * held + 0.002 * rng.normal(size=n), "ee_ty": 0.002 * rng.normal(size=n),
-            "ee_tz": 0.002 * rng.normal(size=n), schema.STATE: state.astype(float), schema.TARGET: poured}
+    vel = np.gradient(tilt, t)
+    poured = 1.5 * np.clip(tilt - 0.6, 0.0, None) * (t <= 12.0) + 1.05 * (t > 12.0)
+    afz = poured + bias_gain * (np.sin(tilt) + 0.5 * np.tanh(vel / 0.05)) + 0.003 * rng.normal(size=n)
+    return {"wrist_pos": 1.8 + tilt, "wrist_vel": vel, "ee_fz": -afz,
+            schema.STATE: state.astype(float), schema.TARGET: poured}
 
 
 def _arrays(n_trials, seed=0):
     rng = np.random.default_rng(seed)
     xs, ys = [], []
     for _ in range(n_trials):
-        src = rng.uniform(2.0, 3.4)
-        tr = _trial(rng, src, rng.uniform(0.1, 0.3), 0.08)
-        xs.append(trial_features(tr, src, CYL))
+        tr = _trial(rng, rng.uniform(0.1, 0.3), 0.08)
+        xs.append(trial_features(tr))
         ys.append(tr[schema.TARGET])
     return np.concatenate(xs), np.concatenate(ys)
 
@@ -103,12 +56,14 @@ def trained():
 
 def test_features_follow_the_wrist_from_its_rest_angle():
     rng = np.random.default_rng(0)
-    tr = _trial(rng, 2.5, 0.2, 0.0)
-    x = trial_features(tr, 2.5, CYL)
+    tr = _trial(rng, 0.2, 0.0)
+    x = trial_features(tr)
     assert x.shape == (1500, len(FEATURES))
-    assert np.allclose(x[:200, 1], 0.0) and x[:, 3].max() == pytest.approx(1.3)
+    assert np.allclose(x[:200, 1], 0.0) and x[:, 1].max() == pytest.approx(1.3)  # from the rest angle
     np.testing.assert_allclose(x[:, 0], -tr["ee_fz"])
-    assert np.all(np.diff(x[:, 5]) >= 0)  # what must have left never decreases
+    np.testing.assert_allclose(x[:, 2], tr["wrist_vel"])
+    with pytest.raises(Exception, match="before the tilt"):
+        trial_features({**tr, schema.STATE: np.ones(1500)})
 
 
 def test_training_learns_the_correction(trained):
@@ -150,7 +105,7 @@ def test_checkpoint_round_trips_through_safetensors(trained, tmp_path):
     ("kind", "tactile", "'kind'"),
     ("param_count", 3, "'param_count'"),
     ("architecture", {"hidden": 0, "layers": 2, "inputs": "analytical_fz_n"}, "'architecture.hidden'"),
-    ("architecture", {"hidden": 8, "layers": 2, "inputs": "tilt_rad,analytical_fz_n"}, "'architecture'"),
+    ("architecture", {"hidden": 8, "layers": 2, "inputs": "wrist_vel,analytical_fz_n"}, "'architecture'"),
     ("normalization", {"mean": [0.0], "std": [1.0]}, "'normalization.mean'"),
 ])
 def test_broken_config_fields_are_one_clear_error(trained, tmp_path, field, value, needle):
@@ -200,23 +155,24 @@ def zero_estimator(trained):
 def test_zero_correction_reads_as_analytical_fz_tick_by_tick(zero_estimator):
     from pourfeel.control.feedback import AnalyticalFzFeedback
     from pourfeel.control.hybrid import HybridFeedback
-    from pourfeel.estimators.hybrid import outflow_model
     from pourfeel.kinematics import EndEffectorWrench
     from pourfeel.sim.world import SimCell, SimRobot, WorldConfig
 
     cell = SimCell(WorldConfig(), source_ml=220.0, seed=1, tactile=False)
     robot = SimRobot(cell)
     wrench = EndEffectorWrench(cell.nominal).wrench
-    hyb = HybridFeedback(zero_estimator, wrench, outflow_model(cell.config), 2.2)
+    hyb = HybridFeedback(zero_estimator, wrench)
     afz = AnalyticalFzFeedback(wrench)
     cell.go_to_pour_pose()
     for fb in (hyb, afz):
         fb.reset()
     for k in range(250):
         if k == 20:
-            hyb.start_baseline(); afz.start_baseline()
+            for fb in (hyb, afz):
+                fb.start_baseline()
         if k == 120:
-            hyb.freeze_baseline(); afz.freeze_baseline()
+            for fb in (hyb, afz):
+                fb.freeze_baseline()
         snap = robot.read()
         a, b = hyb.update(snap), afz.update(snap)
         assert a.ok == b.ok and a.t == b.t
@@ -229,7 +185,6 @@ def test_zero_correction_reads_as_analytical_fz_tick_by_tick(zero_estimator):
 
 def test_logged_pour_with_hybrid_feedback_matches_the_offline_features(trained):
     """The feedback's online readings are what the estimator gives on the logged trial's rows."""
-    from pourfeel.estimators.hybrid import outflow_model
     from pourfeel.pour import closed_loop_pour
 
     est, _, _ = trained
@@ -238,7 +193,7 @@ def test_logged_pour_with_hybrid_feedback_matches_the_offline_features(trained):
     assert res.outcome in ("target_reached", "source_empty", "max_tilt")
     tab = res.table
     online = np.asarray(tab["feedback_n"], dtype=float)
-    x = trial_features(tab, 220.0 * N_TO_M3 * 1e-6, outflow_model())
+    x = trial_features(tab)
     offline = est.predict(x)
     live = np.isfinite(online) & np.isfinite(offline)
     assert live.sum() > 300
@@ -246,15 +201,6 @@ def test_logged_pour_with_hybrid_feedback_matches_the_offline_features(trained):
     diff = np.abs(online[live] - offline[live])
     # the log stores float32: rounding only, no offset (a baseline or window mismatch shifts every row)
     assert np.median(diff) < 1e-3 and diff.max() < 1e-2  # [N]: 0.1 ml and 1 ml
-
-
-def test_hybrid_feedback_needs_the_source_volume(trained):
-    from pourfeel.pour import make_feedback
-    from pourfeel.sim.world import SimCell, WorldConfig
-
-    cell = SimCell(WorldConfig(), source_ml=220.0, seed=0, tactile=False)
-    with pytest.raises(ConfigError, match="source volume"):
-        make_feedback("hybrid", cell, {"hybrid": trained[0]})
 
 
 # ------------------------------------------------------------------------ pourfeel train
