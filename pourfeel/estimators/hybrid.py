@@ -19,6 +19,8 @@ input             what                                                          
 analytical_fz_n   Analytical Fz poured weight (vertical force: the same at any pose)           N
 tilt_rad          wrist rotation since the baseline (the cup's tilt; not the absolute angle)   rad
 wrist_vel         wrist velocity                                                              rad/s
+analytical_fz_    the Analytical Fz's change over the last 100 ms, per second (how fast the    N/s
+rate              weight changes: the stream's and the moving liquid's share of the error)
 ================  ==========================================================================  ======
 
 Left out on purpose, by measurement (see ``docs/hybrid.md``): the absolute joint angles and the
@@ -55,7 +57,9 @@ from pourfeel.errors import CheckpointError, ConfigError, DatasetError, Pourfeel
 from pourfeel.estimators.features import Normalizer, column
 
 KIND = "hybrid"
-FEATURES: tuple[str, ...] = ("analytical_fz_n", "tilt_rad", "wrist_vel")
+FEATURES: tuple[str, ...] = ("analytical_fz_n", "tilt_rad", "wrist_vel", "analytical_fz_rate")
+RATE_ROWS = 10
+"""Rows (ticks at 100 Hz) over which ``analytical_fz_rate`` is the difference quotient."""
 """The hybrid estimator's inputs, in network order (see the module docstring); a checkpoint
 records the ones its correction reads (``architecture.inputs``, all of them by default)."""
 
@@ -131,7 +135,10 @@ def trial_features(trial: Any) -> np.ndarray:
     if first == 0:
         raise DatasetError("trial has no row before the tilt to take the wrist's rest angle from")
     tilt = wrist - float(np.mean(wrist[:first]))
-    return np.stack([-column(trial, "ee_fz"), tilt, column(trial, "wrist_vel")], axis=1)
+    afz = -column(trial, "ee_fz")
+    rate = np.zeros(n)
+    rate[RATE_ROWS:] = (afz[RATE_ROWS:] - afz[:-RATE_ROWS]) / (RATE_ROWS / schema.LOG_RATE_HZ)
+    return np.stack([afz, tilt, column(trial, "wrist_vel"), rate], axis=1)
 
 
 # ------------------------------------------------------------------------------ estimator

@@ -152,7 +152,7 @@ def zero_estimator(trained):
     return HybridEstimator(est.arch, est.normalizer, w, est.residual_std)
 
 
-def test_zero_correction_reads_as_analytical_fz_tick_by_tick(zero_estimator):
+def test_zero_correction_unfiltered_reads_as_analytical_fz_tick_by_tick(zero_estimator):
     from pourfeel.control.feedback import AnalyticalFzFeedback
     from pourfeel.control.hybrid import HybridFeedback
     from pourfeel.kinematics import EndEffectorWrench
@@ -161,7 +161,7 @@ def test_zero_correction_reads_as_analytical_fz_tick_by_tick(zero_estimator):
     cell = SimCell(WorldConfig(), source_ml=220.0, seed=1, tactile=False)
     robot = SimRobot(cell)
     wrench = EndEffectorWrench(cell.nominal).wrench
-    hyb = HybridFeedback(zero_estimator, wrench)
+    hyb = HybridFeedback(zero_estimator, wrench, alpha=1.0, beta=0.0)
     afz = AnalyticalFzFeedback(wrench)
     cell.go_to_pour_pose()
     for fb in (hyb, afz):
@@ -185,22 +185,45 @@ def test_zero_correction_reads_as_analytical_fz_tick_by_tick(zero_estimator):
 
 def test_logged_pour_with_hybrid_feedback_matches_the_offline_features(trained):
     """The feedback's online readings are what the estimator gives on the logged trial's rows."""
+    from pourfeel.control.hybrid import AlphaBetaFilter
     from pourfeel.pour import closed_loop_pour
 
     est, _, _ = trained
+    assert "analytical_fz_rate" in est.arch.input_names
     res = closed_loop_pour(source_ml=220.0, target_ml=60.0, speed_mlps=45.0, feedback="hybrid",
                            models={"hybrid": est}, seed=2, log=True)
     assert res.outcome in ("target_reached", "source_empty", "max_tilt")
     tab = res.table
     online = np.asarray(tab["feedback_n"], dtype=float)
     x = trial_features(tab)
-    offline = est.predict(x)
+    raw = est.predict(x)
+    ab = AlphaBetaFilter()
+    offline = np.array([ab.update(v) for v in raw])  # the source filters its estimate
+    offline[:50] = np.nan  # the filter's start-up (it starts at the freeze, the log a little earlier)
     live = np.isfinite(online) & np.isfinite(offline)
     assert live.sum() > 300
     assert np.all(np.isfinite(online[np.asarray(tab[schema.STATE]) == 2]))
     diff = np.abs(online[live] - offline[live])
     # the log stores float32: rounding only, no offset (a baseline or window mismatch shifts every row)
     assert np.median(diff) < 1e-3 and diff.max() < 1e-2  # [N]: 0.1 ml and 1 ml
+
+
+def test_filter_follows_a_ramp_with_no_lag_and_cuts_noise():
+    from pourfeel.control.hybrid import AlphaBetaFilter
+
+    f = AlphaBetaFilter()
+    k = np.arange(600)
+    ramp = 0.05 + 0.004 * k  # 0.4 N/s at 100 Hz
+    out = np.array([f.update(z) for z in ramp])
+    assert abs(out[-1] - ramp[-1]) < 1e-9
+    noise = np.random.default_rng(0).normal(0.0, 0.02, 4000)
+    f.reset()
+    filtered = np.array([f.update(z) for z in noise])[200:]
+    assert filtered.std() < 0.5 * noise.std()
+    f = AlphaBetaFilter(1.0, 0.0)
+    assert [f.update(z) for z in noise[:20]] == list(noise[:20])
+    with pytest.raises(Exception, match="gains"):
+        AlphaBetaFilter(0.0, 0.1)
 
 
 # ------------------------------------------------------------------------ pourfeel train
