@@ -243,3 +243,30 @@ def test_train_all_trains_the_hybrid_source_and_keeps_it_when_unchanged(tmp_path
     assert isinstance(est, HybridEstimator) and est.info["split"]["test"]
     again = train_all(tmp_path / "ds", tmp_path / "models", ["hybrid"], progress=False)
     assert again["estimators"]["hybrid"]["reused"] is True
+
+
+def test_cli_train_pour_and_evaluate_with_the_hybrid_source(tmp_path):
+    from typer.testing import CliRunner
+
+    from pourfeel.cli import app
+
+    def run(*args: str) -> tuple[int, str]:
+        res = CliRunner().invoke(app, list(args))
+        return res.exit_code, res.output
+
+    data, models = tmp_path / "ds", tmp_path / "models"
+    assert run("collect", "--out", str(data), "--trials", "3", "--workers", "1", "--json")[0] == 0
+    code, o = run("train", "--data", str(data), "--out", str(models), "--estimators", "hybrid", "--json")
+    assert code == 0, o
+    assert (models / "hybrid" / "model.safetensors").is_file()
+    code, o = run("pour", "--feedback", "hybrid", "--models", str(models), "--source-ml", "220",
+                  "--target-ml", "80", "--json")
+    assert code == 0, o
+    res = json.loads(o)
+    assert res["feedback"] == "hybrid" and res["outcome"] == "target_reached" and res["spilled_ml"] == 0.0
+    proto = tmp_path / "p.toml"
+    proto.write_text('[[trial]]\nname = "one"\nspeed_mlps = 45\nsource_ml = 220\ntarget_ml = 120\n'
+                     'location = "novel_left"\n')
+    code, o = run("evaluate", "--models", str(models), "--protocol", str(proto), "--sources", "hybrid", "--json")
+    assert code == 0, o
+    assert json.loads(o)["sources"]["hybrid"]["trials"][0]["error_ml"] is not None
