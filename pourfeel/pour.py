@@ -136,7 +136,8 @@ def check_feedback_for_arm(kind: str, world: WorldConfig) -> None:
                           f"{list(feedbacks_for(world))}")
 
 
-def make_feedback(kind: str, cell: SimCell, models: dict | None = None) -> WeightFeedback:
+def make_feedback(kind: str, cell: SimCell, models: dict | None = None,
+                  source_ml: float | None = None) -> WeightFeedback:
     """The poured-weight feedback source ``kind`` (one of :data:`FEEDBACKS`) for this cell.
 
     Analytical Fz and the learned estimators use the *nominal* model's Jacobian.
@@ -163,7 +164,7 @@ def make_feedback(kind: str, cell: SimCell, models: dict | None = None) -> Weigh
     if kind == "hybrid":
         from pourfeel.control.hybrid import HybridFeedback
 
-        return HybridFeedback(est, wrench)
+        return HybridFeedback(est, wrench, source_n=None if source_ml is None else ml_to_newton(source_ml))
     cols = {"tactile": schema.TACTILE_FEATURES, "proprioceptive": schema.PROPRIOCEPTIVE_FEATURES,
             "multimodal": schema.MULTIMODAL_FEATURES}[kind]
     return LearnedFeedback(est.predict_one, FeatureBuilder(list(cols), wrench_fn=wrench), name=kind)
@@ -228,7 +229,7 @@ def closed_loop_pour(
     tactile = feedback in ("tactile", "multimodal") or log or record
     cell = SimCell(world, source_ml=source_ml, location=location, grasp=grasp, seed=seed, tactile=tactile)
     check_pour_request(source_ml, target_ml, cell.receiver_capacity_ml, speed_mlps=speed_mlps)
-    fb = make_feedback(feedback, cell, models)
+    fb = make_feedback(feedback, cell, models, source_ml=source_ml)
     cp = controller or ControllerParams()
     gains = cp.pid
     changes = {k: v for k, v in (("kp", kp), ("ki", ki), ("kd", kd)) if v is not None}

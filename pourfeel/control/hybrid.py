@@ -78,11 +78,15 @@ class HybridFeedback:
     name = "hybrid"
 
     def __init__(self, estimator: Any, wrench_fn: WrenchFn, torque_window: int = 100,
-                 alpha: float = FILTER_ALPHA, beta: float = FILTER_BETA):
+                 alpha: float = FILTER_ALPHA, beta: float = FILTER_BETA, source_n: float | None = None):
+        needs = "source_n" in getattr(getattr(estimator, "arch", None), "input_names", ())
+        if needs and not (source_n is not None and math.isfinite(source_n) and source_n > 0):
+            raise PourfeelError(f"this hybrid estimator reads the pour request's source volume; got {source_n!r}")
         self.estimator = estimator
         self.filter = AlphaBetaFilter(alpha, beta)
         self._w = _TorqueWrench(wrench_fn, torque_window)
         self._x = np.zeros(len(FEATURES))
+        self._x[4] = float("nan") if source_n is None else float(source_n)
         self._hist = np.zeros(RATE_ROWS)
         self.reset()
 

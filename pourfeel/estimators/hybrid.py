@@ -8,8 +8,8 @@ at locations and grasps the campaign never visited. Its estimate is::
 with ``afz`` the Analytical Fz poured weight (``Fz_baseline - Fz`` of ``J^{+T} tau``) and ``net``
 a small tanh MLP trained on the campaign's ``gt_poured_n - afz``: a model of the Analytical Fz's
 own error (the wrist's friction and torque ripple, the moving liquid's moment leaking into Fz,
-the arm's dynamics), which depends on how far and how fast the wrist turns, not on how much has
-been poured. With the output layer zeroed the estimate is exactly Analytical Fz. Every input is
+the arm's dynamics), which depends on how far and how fast the wrist turns and on how much
+liquid the cup holds, not on where the arm is. With the output layer zeroed the estimate is exactly Analytical Fz. Every input is
 one a robot has at pour time and none depends on where the receiver stands or how high the cup
 is held:
 
@@ -21,16 +21,18 @@ tilt_rad          wrist rotation since the baseline (the cup's tilt; not the abs
 wrist_vel         wrist velocity                                                              rad/s
 analytical_fz_    the Analytical Fz's change over the last 100 ms, per second (how fast the    N/s
 rate              weight changes: the stream's and the moving liquid's share of the error)
+source_n          the weight of the source water as the pour request states it (with the      N
+                  poured estimate it says how much the cup still holds, whose moment leaks)
 ================  ==========================================================================  ======
 
 Left out on purpose, by measurement (see ``docs/hybrid.md``): the absolute joint angles and the
 base-frame moments and horizontal forces the Proprioceptive estimator reads (at one trained
 location they never change, so a network learns them as constants and goes wrong wherever they
 differ; even their yaw-invariant combinations depend on the grasp height), and an outflow model of
-the cup (what must have left at the largest tilt so far, from the container profile and the
-requested source volume): it helps offline on the campaign's F/T-fed pours, but a prior that ties
-the poured weight to the tilt history is learned under the campaign's controller and biases the
-estimate once the estimate itself drives the tilt.
+the cup (what must have left at the largest tilt so far, from the container profile): it helps
+offline on the campaign's F/T-fed pours, but a prior that ties the poured weight to the tilt
+history is learned under the campaign's controller and biases the estimate once the estimate
+itself drives the tilt.
 
 Saved like the paper's estimators, as ``<models>/hybrid/model.safetensors`` + ``config.json``
 (format ``pourfeel-estimator``, kind ``hybrid``); :func:`load_hybrid` checks every field and every
@@ -57,7 +59,7 @@ from pourfeel.errors import CheckpointError, ConfigError, DatasetError, Pourfeel
 from pourfeel.estimators.features import Normalizer, column
 
 KIND = "hybrid"
-FEATURES: tuple[str, ...] = ("analytical_fz_n", "tilt_rad", "wrist_vel", "analytical_fz_rate")
+FEATURES: tuple[str, ...] = ("analytical_fz_n", "tilt_rad", "wrist_vel", "analytical_fz_rate", "source_n")
 RATE_ROWS = 10
 """Rows (ticks at 100 Hz) over which ``analytical_fz_rate`` is the difference quotient."""
 """The hybrid estimator's inputs, in network order (see the module docstring); a checkpoint
@@ -121,8 +123,11 @@ class HybridTrainConfig(Params):
 # ------------------------------------------------------------------------------- features
 
 
-def trial_features(trial: Any) -> np.ndarray:
+def trial_features(trial: Any, source_n: float = float("nan")) -> np.ndarray:
     """The inputs of every row of a logged trial, shape ``(n, len(FEATURES))``, as online.
+
+    ``source_n`` is the trial's requested source weight [N] (the campaign index records it); NaN
+    leaves that column NaN, for a correction that does not read it.
 
     The tilt is the wrist angle minus its mean over the rows before the tilt starts (the wrist is
     still there, as during the baseline).
@@ -138,7 +143,7 @@ def trial_features(trial: Any) -> np.ndarray:
     afz = -column(trial, "ee_fz")
     rate = np.zeros(n)
     rate[RATE_ROWS:] = (afz[RATE_ROWS:] - afz[:-RATE_ROWS]) / (RATE_ROWS / schema.LOG_RATE_HZ)
-    return np.stack([afz, tilt, column(trial, "wrist_vel"), rate], axis=1)
+    return np.stack([afz, tilt, column(trial, "wrist_vel"), rate, np.full(n, float(source_n))], axis=1)
 
 
 # ------------------------------------------------------------------------------ estimator
@@ -225,9 +230,10 @@ def gather(ds: Any, indices: Sequence[int]) -> tuple[list[np.ndarray], list[np.n
     """Per-trial features and targets of dataset ``ds``'s trials ``indices`` (non-finite rows dropped)."""
     cols = ["wrist_pos", "wrist_vel", "ee_fz", schema.STATE, schema.TARGET]
     xs, ys = [], []
+    recs = {r.index: r for r in ds.trials()}
     for i in indices:
         tab = ds.read_trial(i, cols)
-        x = trial_features(tab)
+        x = trial_features(tab, float(recs[i].params.get("source_n", float("nan"))))
         y = column(tab, schema.TARGET)
         ok = np.isfinite(x).all(axis=1) & np.isfinite(y)
         xs.append(x[ok])

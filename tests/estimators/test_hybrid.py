@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pourfeel.data import schema
-from pourfeel.errors import CheckpointError
+from pourfeel.errors import CheckpointError, PourfeelError
 from pourfeel.estimators.hybrid import (
     FEATURES,
     HybridEstimator,
@@ -42,7 +42,7 @@ def _arrays(n_trials, seed=0):
     xs, ys = [], []
     for _ in range(n_trials):
         tr = _trial(rng, rng.uniform(0.1, 0.3), 0.08)
-        xs.append(trial_features(tr))
+        xs.append(trial_features(tr, rng.uniform(2.0, 3.4)))
         ys.append(tr[schema.TARGET])
     return np.concatenate(xs), np.concatenate(ys)
 
@@ -57,11 +57,12 @@ def trained():
 def test_features_follow_the_wrist_from_its_rest_angle():
     rng = np.random.default_rng(0)
     tr = _trial(rng, 0.2, 0.0)
-    x = trial_features(tr)
+    x = trial_features(tr, 2.5)
     assert x.shape == (1500, len(FEATURES))
     assert np.allclose(x[:200, 1], 0.0) and x[:, 1].max() == pytest.approx(1.3)  # from the rest angle
     np.testing.assert_allclose(x[:, 0], -tr["ee_fz"])
     np.testing.assert_allclose(x[:, 2], tr["wrist_vel"])
+    assert np.all(x[:, 4] == 2.5) and np.isnan(trial_features(tr)[:, 4]).all()
     with pytest.raises(Exception, match="before the tilt"):
         trial_features({**tr, schema.STATE: np.ones(1500)})
 
@@ -161,7 +162,7 @@ def test_zero_correction_unfiltered_reads_as_analytical_fz_tick_by_tick(zero_est
     cell = SimCell(WorldConfig(), source_ml=220.0, seed=1, tactile=False)
     robot = SimRobot(cell)
     wrench = EndEffectorWrench(cell.nominal).wrench
-    hyb = HybridFeedback(zero_estimator, wrench, alpha=1.0, beta=0.0)
+    hyb = HybridFeedback(zero_estimator, wrench, alpha=1.0, beta=0.0, source_n=2.2)
     afz = AnalyticalFzFeedback(wrench)
     cell.go_to_pour_pose()
     for fb in (hyb, afz):
@@ -187,6 +188,7 @@ def test_logged_pour_with_hybrid_feedback_matches_the_offline_features(trained):
     """The feedback's online readings are what the estimator gives on the logged trial's rows."""
     from pourfeel.control.hybrid import AlphaBetaFilter
     from pourfeel.pour import closed_loop_pour
+    from pourfeel.units import ml_to_newton
 
     est, _, _ = trained
     assert "analytical_fz_rate" in est.arch.input_names
@@ -195,7 +197,7 @@ def test_logged_pour_with_hybrid_feedback_matches_the_offline_features(trained):
     assert res.outcome in ("target_reached", "source_empty", "max_tilt")
     tab = res.table
     online = np.asarray(tab["feedback_n"], dtype=float)
-    x = trial_features(tab)
+    x = trial_features(tab, ml_to_newton(220.0))
     raw = est.predict(x)
     ab = AlphaBetaFilter()
     offline = np.array([ab.update(v) for v in raw])  # the source filters its estimate
@@ -206,6 +208,17 @@ def test_logged_pour_with_hybrid_feedback_matches_the_offline_features(trained):
     diff = np.abs(online[live] - offline[live])
     # the log stores float32: rounding only, no offset (a baseline or window mismatch shifts every row)
     assert np.median(diff) < 1e-3 and diff.max() < 1e-2  # [N]: 0.1 ml and 1 ml
+
+
+def test_a_source_volume_reading_estimator_needs_the_request_s_volume(trained):
+    from pourfeel.pour import make_feedback
+    from pourfeel.sim.world import SimCell, WorldConfig
+
+    cell = SimCell(WorldConfig(), source_ml=220.0, seed=0, tactile=False)
+    assert "source_n" in trained[0].arch.input_names
+    with pytest.raises(PourfeelError, match="source volume"):
+        make_feedback("hybrid", cell, {"hybrid": trained[0]})
+    assert make_feedback("hybrid", cell, {"hybrid": trained[0]}, source_ml=220.0).name == "hybrid"
 
 
 def test_filter_follows_a_ramp_with_no_lag_and_cuts_noise():
