@@ -392,9 +392,11 @@ def reproduce(
         figs[key] = FIGURES[key][0]
         timings["figures"] += time.perf_counter() - t_fig
 
-    # 5. beyond the paper: the paper's controller and the new one (predictive stop, fast approach)
+    # 5. beyond the paper: the hybrid source, and the paper's controller next to the new one
     te = time.perf_counter()
-    beyond = beyond_the_paper(models, world, evals, sz, seed, progress, n_workers)
+    beyond_models, hybrid_training = _train_hybrid(ds, root / "models", sz, seed)
+    beyond = beyond_the_paper({**models, **beyond_models}, world, evals, sz, seed, progress, n_workers)
+    beyond["training"] = hybrid_training
     timings["beyond the paper"] = time.perf_counter() - te
 
     # 6. Fig. 5 and one pour's traces
@@ -447,6 +449,18 @@ def reproduce(
         "figures": {k: str(root / v) for k, v in figs.items()},
     }
     return metrics
+
+
+def _train_hybrid(ds: Dataset, model_dir: Path, sz: ReproduceSizes, seed: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The hybrid source (Analytical Fz plus a learned correction, :mod:`pourfeel.estimators.hybrid`)
+    trained on the run's campaign, or reused; not part of the paper's tables."""
+    from pourfeel.estimators.hybrid import HybridTrainConfig, load_hybrid
+    from pourfeel.estimators.pipeline import train_hybrid_into
+
+    # the paper's regime is 2000 epochs; the hybrid's own is 40: a smaller run scales it the same way
+    cfg = HybridTrainConfig(epochs=max(2, round(HybridTrainConfig().epochs * min(sz.epochs, FULL.epochs) / FULL.epochs)))
+    summary = {"hybrid": train_hybrid_into(ds.root, model_dir, seed, cfg)}
+    return {"hybrid": load_hybrid(model_dir / "hybrid")}, summary
 
 
 BEYOND_CONTROLLER = {"stop": "predictive", "approach": "fast"}
