@@ -1,12 +1,19 @@
 """The fused training step (shuffled-row gather, forward, backward) compiled with numba.
 
 :func:`step_kernel` gives the step compiled for one network size (the sizes are constants of the
-compiled code): it walks the batch in blocks of :data:`LN` rows, gathers a block's packed rows
-feature-major into a small array on the stack (one vector gather per feature; the rows
-:data:`PF` ahead are prefetched meanwhile), runs every loop over the block's rows as vector
-arithmetic (512-bit where the CPU has it), and accumulates the gradient of the mean squared
-error per row lane; the lanes are summed once at the end. The mathematics is
-:class:`~pourfeel.estimators.engines.FastTrainer`'s (same flat parameters, same packed rows);
+compiled code). It walks the batch in blocks of :data:`LN` rows and holds one feature of a block
+as one vector value of :data:`LN` float32 lanes (:data:`vec`, an LLVM vector the compiler keeps
+in one register where the CPU has 512-bit vectors, in two or four narrower ones elsewhere):
+
+* a block's rows are gathered feature-major, one vector gather per packed column with 32-bit
+  row offsets; the cache lines of the rows :data:`PF` ahead are prefetched a couple at a time
+  between the layers' arithmetic, so their misses overlap with it;
+* every layer is splat-weight times feature-vector multiply-adds, the ReLUs are lane selects,
+  and the gradient of the mean squared error is summed per lane in vectors on the stack (one
+  per parameter); the lanes are summed once at the end of the call.
+
+There are no threads: the step runs on the calling thread (it releases the GIL). The mathematics
+is :class:`~pourfeel.estimators.engines.FastTrainer`'s (same flat parameters, same packed rows);
 only the order of the float32 sums differs. Adam and the schedule stay torch's.
 
 The machine code is kept in numba's on-disk cache, so only the first run on a machine pays the
@@ -34,14 +41,16 @@ import numpy as np
 from llvmlite import ir
 from numba import types
 from numba.core import cgutils
-from numba.extending import intrinsic
+from numba.extending import intrinsic, models, register_model
 
 from pourfeel.estimators import cachedir
 
-LN = 32
-"""Rows per block: the lane count of the kernel's inner loops."""
-PF = 64
-"""Rows ahead of the block whose data is prefetched."""
+LN = 16
+"""Rows per block: the lanes of one :data:`vec` (16 float32: one 512-bit register)."""
+PF = 32
+"""Rows ahead of the block whose cache lines are prefetched."""
+PF_EACH = 2
+"""Prefetches issued between two pieces of a block's arithmetic."""
 
 
 class KernelCacheWarning(RuntimeWarning):
@@ -51,7 +60,140 @@ class KernelCacheWarning(RuntimeWarning):
 UnsafeCache = cachedir.UnsafeCache
 
 
-# ------------------------------------------------------------------------------ the kernel
+# --------------------------------------------------------------------- lane vectors for numba
+
+_F32, _F64, _I32, _I64 = ir.FloatType(), ir.DoubleType(), ir.IntType(32), ir.IntType(64)
+_VEC = ir.VectorType(_F32, LN)
+_VEC_I32 = ir.VectorType(_I32, LN)
+_VEC_I64 = ir.VectorType(_I64, LN)
+
+
+class LaneVector(types.Type):
+    """numba's type of :data:`LN` float32 lanes held as one LLVM vector value."""
+
+    def __init__(self) -> None:
+        super().__init__(name=f"float32x{LN}")
+
+
+vec = LaneVector()
+"""The one :class:`LaneVector` type."""
+
+
+@register_model(LaneVector)
+class _LaneVectorModel(models.PrimitiveModel):
+    def __init__(self, dmm: Any, fe_type: Any) -> None:
+        super().__init__(dmm, fe_type, _VEC)
+
+
+def _splat(builder: Any, x: Any, vty: Any = _VEC) -> Any:
+    v = builder.insert_element(ir.Constant(vty, None), x, ir.Constant(_I32, 0))
+    return builder.shuffle_vector(v, ir.Constant(vty, None), ir.Constant(_VEC_I32, [0] * LN))
+
+
+_ZERO = ir.Constant(_VEC, [0.0] * LN)
+_ONE = ir.Constant(_VEC, [1.0] * LN)
+
+
+@intrinsic
+def vsplat(typingctx: Any, x: Any) -> Any:
+    """A vector with ``x`` (as float32) in every lane."""
+    if not isinstance(x, types.Float | types.Integer):
+        return None
+
+    def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
+        return _splat(builder, context.cast(builder, args[0], sig.args[0], types.float32))
+
+    return vec(x), codegen
+
+
+def _lanewise(op: str) -> Any:
+    @intrinsic
+    def fn(typingctx: Any, a: Any, b: Any) -> Any:
+        if a != vec or b != vec:
+            return None
+
+        def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
+            return getattr(builder, op)(args[0], args[1])
+
+        return vec(vec, vec), codegen
+
+    return fn
+
+
+vsub = _lanewise("fsub")
+"""``vsub(a, b)``: ``a - b`` lane by lane."""
+vmul = _lanewise("fmul")
+"""``vmul(a, b)``: ``a * b`` lane by lane."""
+
+
+@intrinsic
+def vmuladd(typingctx: Any, acc: Any, a: Any, b: Any) -> Any:
+    """``acc + a * b`` lane by lane, as one fused multiply-add where the CPU has one."""
+    if acc != vec or a != vec or b != vec:
+        return None
+
+    def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_VEC, [_VEC] * 3),
+                                            f"llvm.fmuladd.v{LN}f32")
+        return builder.call(fn, [args[1], args[2], args[0]])
+
+    return vec(vec, vec, vec), codegen
+
+
+@intrinsic
+def vwhere_pos(typingctx: Any, m: Any, a: Any) -> Any:
+    """``a`` in the lanes where ``m > 0``, else 0 (``vwhere_pos(a, a)`` is the ReLU)."""
+    if m != vec or a != vec:
+        return None
+
+    def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
+        return builder.select(builder.fcmp_ordered(">", args[0], _ZERO), args[1], _ZERO)
+
+    return vec(vec, vec), codegen
+
+
+@intrinsic
+def vlanes_below(typingctx: Any, k: Any) -> Any:
+    """1.0 in the lanes ``q < k``, else 0.0."""
+    if not isinstance(k, types.Integer):
+        return None
+
+    def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
+        kk = _splat(builder, context.cast(builder, args[0], sig.args[0], types.int64), _VEC_I64)
+        below = builder.icmp_signed("<", ir.Constant(_VEC_I64, list(range(LN))), kk)
+        return builder.select(below, _ONE, _ZERO)
+
+    return vec(k), codegen
+
+
+@intrinsic
+def vsum_into(typingctx: Any, s: Any, a: Any) -> Any:
+    """``s + a[0] + a[1] + ... + a[LN-1]``, in float64, in lane order."""
+    if not isinstance(s, types.Float) or a != vec:
+        return None
+
+    def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
+        acc = context.cast(builder, args[0], sig.args[0], types.float64)
+        for q in range(LN):
+            acc = builder.fadd(acc, builder.fpext(builder.extract_element(args[1], ir.Constant(_I32, q)), _F64))
+        return acc
+
+    return types.float64(s, vec), codegen
+
+
+@intrinsic
+def vsum(typingctx: Any, a: Any) -> Any:
+    """``0 + a[0] + a[1] + ... + a[LN-1]``, in float32, in lane order."""
+    if a != vec:
+        return None
+
+    def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
+        acc = ir.Constant(_F32, 0.0)
+        for q in range(LN):
+            acc = builder.fadd(acc, builder.extract_element(args[0], ir.Constant(_I32, q)))
+        return acc
+
+    return types.float32(vec), codegen
 
 
 def _stack_array(item: Any, ir_item: Any) -> Any:
@@ -59,55 +201,71 @@ def _stack_array(item: Any, ir_item: Any) -> Any:
     def stack(typingctx: Any, size: Any) -> Any:
         if not isinstance(size, types.IntegerLiteral):
             return None
-        count = ir.Constant(ir.IntType(64), size.literal_value)
+        count = ir.Constant(_I64, size.literal_value)
 
         def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
-            return cgutils.alloca_once(builder, ir_item, size=count)
+            slot = cgutils.alloca_once(builder, ir_item, size=count)
+            slot.align = 64  # whole cache lines; a vector load or store never splits one
+            return slot
 
         return types.CPointer(item)(size), codegen
 
     return stack
 
 
-_stack_f32 = _stack_array(types.float32, ir.FloatType())
-"""``_stack_f32(size)``: a pointer to ``size`` float32 on the compiled function's stack (``size`` a constant)."""
-_stack_i32 = _stack_array(types.int32, ir.IntType(32))
-"""``_stack_i32(size)``: the same for int32."""
+stack_vec = _stack_array(vec, _VEC)
+"""``stack_vec(size)``: ``size`` vectors on the compiled function's stack (``size`` a constant), indexed ``p[i]``."""
+stack_i32 = _stack_array(types.int32, _I32)
+"""``stack_i32(size)``: the same for int32."""
+stack_i64 = _stack_array(types.int64, _I64)
+"""``stack_i64(size)``: the same for int64."""
 
 
 @intrinsic
-def _gather_lanes(typingctx: Any, flat: Any, offp: Any, col: Any, dstp: Any, dst_at: Any) -> Any:
-    """``dst[dst_at + q] = flat[off[q] + col]`` for the :data:`LN` lanes ``q``, as one vector gather.
+def vgather(typingctx: Any, flat: Any, offp: Any, col: Any) -> Any:
+    """Lane ``q``: ``flat[off[q] + col]``, as one vector gather with 32-bit offsets.
 
-    ``flat``: 1-D float32 array; ``offp``: pointer to :data:`LN` int32 row offsets; ``dstp``:
-    float32 pointer. Every offset must address a row of ``flat``.
+    ``flat``: 1-D float32 array; ``offp``: a :func:`stack_i32` of :data:`LN` element offsets,
+    each the start of a row of ``flat``; ``col``: the column.
     """
-    if not (isinstance(flat, types.Array) and flat.ndim == 1):
+    if not (isinstance(flat, types.Array) and flat.ndim == 1 and isinstance(col, types.Integer)):
         return None
 
-    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
-        f32, i32, i64 = ir.FloatType(), ir.IntType(32), ir.IntType(64)
-        vi32, vi64, vf = ir.VectorType(i32, LN), ir.VectorType(i64, LN), ir.VectorType(f32, LN)
-        lane0 = ir.Constant(vi32, [0] * LN)
+    def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
+        arr = context.make_array(sig.args[0])(context, builder, args[0])
+        offs = builder.sext(builder.load(builder.bitcast(args[1], _VEC_I32.as_pointer()), align=64), _VEC_I64)
+        column = builder.gep(arr.data, [context.cast(builder, args[2], sig.args[2], types.int64)], inbounds=True)
+        # ``column + offs`` as one vector GEP (a scalar base plus sign-extended 32-bit offsets), so
+        # the CPU's 32-bit-offset gather is used; llvmlite's builder only makes scalar GEPs
+        ptrs = ir.instructions.GEPInstr(builder.block, column, [offs], inbounds=True, name="rows",
+                                        source_etype=_F32)
+        ptrs.type = ir.VectorType(_F32.as_pointer(), LN)
+        builder._insert(ptrs)
+        mask = ir.VectorType(ir.IntType(1), LN)
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_VEC, [ptrs.type, _I32, mask, _VEC]),
+                                            f"llvm.masked.gather.v{LN}f32.v{LN}p0")
+        return builder.call(fn, [ptrs, ir.Constant(_I32, 4), ir.Constant(mask, [1] * LN), ir.Constant(_VEC, None)])
 
-        def splat(x: Any) -> Any:
-            v = builder.insert_element(ir.Constant(vi64, None), x, ir.Constant(i32, 0))
-            return builder.shuffle_vector(v, ir.Constant(vi64, None), lane0)
+    return vec(flat, offp, col), codegen
 
-        arr = context.make_array(signature.args[0])(context, builder, args[0])
-        offs = builder.sext(builder.load(builder.bitcast(args[1], vi32.as_pointer()), align=4), vi64)
-        elems = builder.add(offs, splat(builder.sext(args[2], i64) if args[2].type != i64 else args[2]))
-        addr = builder.add(splat(builder.ptrtoint(arr.data, i64)), builder.shl(elems, ir.Constant(vi64, [2] * LN)))
-        ptrs = builder.inttoptr(addr, ir.VectorType(f32.as_pointer(), LN))
-        mask_t = ir.VectorType(ir.IntType(1), LN)
-        fnty = ir.FunctionType(vf, [ptrs.type, i32, mask_t, vf])
-        fn = cgutils.get_or_insert_function(builder.module, fnty, f"llvm.masked.gather.v{LN}f32.v{LN}p0")
-        val = builder.call(fn, [ptrs, ir.Constant(i32, 4), ir.Constant(mask_t, [1] * LN), ir.Constant(vf, None)])
-        dst = builder.gep(args[3], [args[4]])
-        builder.store(val, builder.bitcast(dst, vf.as_pointer()), align=4)
+
+@intrinsic
+def prefetch(typingctx: Any, flat: Any, at: Any) -> Any:
+    """Hint the CPU to fetch the cache line of ``flat[at]`` (1-D float32) into its L2 cache."""
+    if not (isinstance(flat, types.Array) and flat.ndim == 1 and isinstance(at, types.Integer)):
+        return None
+
+    def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
+        arr = context.make_array(sig.args[0])(context, builder, args[0])
+        ptr = builder.gep(arr.data, [context.cast(builder, args[1], sig.args[1], types.int64)])
+        i8p = ir.IntType(8).as_pointer()
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [i8p, _I32, _I32, _I32]),
+                                            "llvm.prefetch.p0i8")
+        # read, locality 2 (L2), data
+        builder.call(fn, [builder.bitcast(ptr, i8p), ir.Constant(_I32, 0), ir.Constant(_I32, 2), ir.Constant(_I32, 1)])
         return context.get_dummy_value()
 
-    return types.none(flat, offp, types.intp, dstp, types.intp), codegen
+    return types.none(flat, at), codegen
 
 
 @intrinsic
@@ -115,7 +273,8 @@ def _wide_vectors(typingctx: Any) -> Any:
     """Let the compiler use the CPU's widest vectors (512-bit where there are) in this function.
 
     LLVM's tuning for many AVX-512 CPUs prefers 256-bit vectors (whole programs can lose clock
-    speed on wide ones); this kernel is all vector arithmetic, and wider is faster.
+    speed on wide ones) and would split every :data:`vec` in two; this kernel is all vector
+    arithmetic, and wider is faster.
     """
     def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
         attrs = builder.function.attributes
@@ -127,30 +286,14 @@ def _wide_vectors(typingctx: Any) -> Any:
     return types.none(), codegen
 
 
-@intrinsic
-def _prefetch(typingctx: Any, ary: Any, row: Any, col: Any) -> Any:
-    """Hint the CPU to fetch element ``ary[row, col]`` of a 2-D float32 array into the caches."""
-    if not (isinstance(ary, types.Array) and ary.ndim == 2):
-        return None
-
-    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
-        arr = context.make_array(signature.args[0])(context, builder, args[0])
-        ptr = cgutils.get_item_pointer(context, builder, signature.args[0], arr, [args[1], args[2]])
-        i8p = ir.IntType(8).as_pointer()
-        i32 = ir.IntType(32)
-        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
-        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
-        builder.call(fn, [builder.bitcast(ptr, i8p), ir.Constant(i32, 0), ir.Constant(i32, 2), ir.Constant(i32, 1)])
-        return context.get_dummy_value()
-
-    return types.none(ary, types.intp, types.intp), codegen
+# ------------------------------------------------------------------------------ the kernel
 
 
 def _make_step(tact: bool, E: int, K: int, ND: int, H: int) -> Any:
     """The step for one network size, as a plain Python function for numba to compile.
 
     The sizes are closure constants, so numba compiles one specialised function per size (loop
-    bounds and offsets known, the loops unrolled and vectorised) and caches each separately.
+    bounds and offsets known, the loops unrolled) and caches each separately.
     """
     tact, E, K, ND, H = bool(tact), int(E), int(K), int(ND), int(H)
     E1 = E + 1
@@ -165,7 +308,9 @@ def _make_step(tact: bool, E: int, K: int, ND: int, H: int) -> Any:
     YCOL = DCOL + NDW
     NCOL = YCOL + 1
     K2 = 2 * K if tact else 1
-    NP_LN, NCOL_LN, W2E_LN, H1_LN, H_LN = NP * LN, NCOL * LN, W2E_W * LN, (H + 1) * LN, H * LN
+    H1 = H + 1
+    LINES = (NCOL * 4 + 63) // 64  # cache lines of a row's used columns (rows start on a line)
+    NPF = LN * LINES
 
     def _step(data: np.ndarray, idx: np.ndarray, start: int, n: int, P: np.ndarray, G: np.ndarray,
               grad: bool) -> float:  # pragma: no cover - compiled
@@ -174,117 +319,113 @@ def _make_step(tact: bool, E: int, K: int, ND: int, H: int) -> Any:
         With ``grad``, writes the gradient of the mean squared error (scaled by ``2 / n``) into
         ``G``. Returns the summed squared error [target units^2]. Layout: see :class:`~pourfeel.estimators.engines.Layout`.
         """
-        # all working arrays on the stack: the compiler then knows they alias nothing else and
-        # keeps the lanes in vector registers
-        acc = numba.carray(_stack_f32(NP_LN), (NP, LN))
-        xtp = _stack_f32(NCOL_LN)
-        xt = numba.carray(xtp, (NCOL, LN))
-        e = numba.carray(_stack_f32(W2E_LN), (W2E_W, LN))
-        h = numba.carray(_stack_f32(H1_LN), (H + 1, LN))
-        M = numba.carray(_stack_f32(H_LN), (H, LN))
-        valid = numba.carray(_stack_f32(LN), (LN,))
-        s2 = numba.carray(_stack_f32(LN), (LN,))
-        r = numba.carray(_stack_f32(LN), (LN,))
-        offp = _stack_i32(LN)
-        off = numba.carray(offp, (LN,))
+        acc = stack_vec(NP)  # per-lane gradient sums, one vector per parameter
+        xt = stack_vec(NCOL)  # the block, feature-major
+        e = stack_vec(W2E_W)  # encodings and their one
+        h = stack_vec(H1)  # hidden activations and their one
+        M = stack_vec(H)  # gradient at the hidden pre-activations, without the output weight's factor
+        off = stack_i32(LN)
+        ahead = stack_i64(NPF)
         flat = data.reshape(-1)
         ROW = data.shape[1]
         _wide_vectors()
-        zero = np.float32(0.0)
-        # the lanes actually used (LN unless the batch is smaller): a bound the compiler does not
-        # know, so it vectorises the lane loops instead of unrolling them into scalars
-        lanes = min(LN, n)
+        zero = vsplat(np.float32(0.0))
+        one = vsplat(np.float32(1.0))
         if grad:
             for p in range(NP):
-                for q in range(lanes):
-                    acc[p, q] = zero
+                acc[p] = zero
         sse = 0.0
-        for b0 in range(0, n, lanes):
-            for q in range(LN):  # where the block's rows start in the flat data
-                j = b0 + PF + q  # and the row PF ahead set on its way into the caches
+        for b0 in range(0, n, LN):
+            # the lines of the rows PF ahead, prefetched a few at a time during the arithmetic
+            # (a burst of misses at once would stall the core)
+            n_ahead = 0
+            for q in range(LN):
+                j = b0 + PF + q
                 if j < n:
-                    ahead = idx[start + j]
-                    for o in range(0, NCOL, 16):
-                        _prefetch(data, ahead, o)
+                    row = idx[start + j] * ROW
+                    for o in range(LINES):
+                        ahead[n_ahead] = row + 16 * o
+                        n_ahead += 1
+            sent = 0
+            first = idx[start + b0] * ROW
+            for q in range(LN):  # a lane past the batch's end reads a real row, masked out below
                 i = b0 + q
-                if i < n:
-                    off[q] = np.int32(idx[start + i] * ROW)
-                    valid[q] = 1.0
-                else:  # a lane past the batch's end: a real row, masked out of the error
-                    off[q] = np.int32(idx[start + b0] * ROW)
-                    valid[q] = 0.0
-            for c in range(NCOL):  # gather the block, feature-major
-                _gather_lanes(flat, offp, c, xtp, c * LN)
-            # Each lane loop below holds its whole sum (the inner loops have constant bounds and
-            # unroll), so the sums stay in registers and the lane loop vectorises.
+                off[q] = np.int32(idx[start + i] * ROW) if i < n else np.int32(first)
+            valid = vlanes_below(n - b0)
+            for c in range(NCOL):
+                xt[c] = vgather(flat, off, c)
             if tact:
                 for j in range(K):
-                    for q in range(lanes):
-                        t1 = zero
-                        t2 = zero
-                        for c in range(E1):
-                            t1 += P[j * E1 + c] * xt[c, q]
-                            t2 += P[OFF_A2 + j * E1 + c] * xt[E + c, q]
-                        e[j, q] = t1 if t1 > zero else zero
-                        e[K + j, q] = t2 if t2 > zero else zero
-                for q in range(lanes):
-                    e[2 * K, q] = 1.0
+                    for _ in range(PF_EACH):
+                        if sent < n_ahead:
+                            prefetch(flat, ahead[sent])
+                            sent += 1
+                    s1 = zero
+                    s2 = zero
+                    for c in range(E1):
+                        s1 = vmuladd(s1, vsplat(P[j * E1 + c]), xt[c])
+                        s2 = vmuladd(s2, vsplat(P[OFF_A2 + j * E1 + c]), xt[E + c])
+                    e[j] = vwhere_pos(s1, s1)
+                    e[K + j] = vwhere_pos(s2, s2)
+                e[2 * K] = one
             for i in range(H):
-                for q in range(lanes):
-                    t1 = zero
-                    if tact:
-                        for j in range(W2E_W):
-                            t1 += P[OFF_W2E + i * W2E_W + j] * e[j, q]
-                    for d in range(NDW):
-                        t1 += P[OFF_W2D + i * NDW + d] * xt[DCOL + d, q]
-                    h[i, q] = t1 if t1 > zero else zero
-            for q in range(lanes):
-                h[H, q] = 1.0
-                t1 = zero
-                for i in range(H + 1):
-                    t1 += P[OFF_W3 + i] * h[i, q]
-                r[q] = (t1 - xt[YCOL, q]) * valid[q]
-            for q in range(lanes):
-                sse += np.float64(r[q] * r[q])
-            if not grad:
-                continue
-            for i in range(H + 1):
-                for q in range(lanes):
-                    acc[OFF_W3 + i, q] += r[q] * h[i, q]
-            for i in range(H):
-                w = P[OFF_W3 + i]
-                for q in range(lanes):
-                    M[i, q] = r[q] * w if h[i, q] > zero else zero
-            for i in range(H):
-                for d in range(NDW):
-                    for q in range(lanes):
-                        acc[OFF_W2D + i * NDW + d, q] += M[i, q] * xt[DCOL + d, q]
+                for _ in range(PF_EACH):
+                    if sent < n_ahead:
+                        prefetch(flat, ahead[sent])
+                        sent += 1
+                a = zero
                 if tact:
                     for j in range(W2E_W):
-                        for q in range(lanes):
-                            acc[OFF_W2E + i * W2E_W + j, q] += M[i, q] * e[j, q]
-            if tact:
-                for j in range(K2):
-                    for q in range(lanes):
-                        t1 = zero
+                        a = vmuladd(a, vsplat(P[OFF_W2E + i * W2E_W + j]), e[j])
+                for d in range(NDW):
+                    a = vmuladd(a, vsplat(P[OFF_W2D + i * NDW + d]), xt[DCOL + d])
+                h[i] = vwhere_pos(a, a)
+            h[H] = one
+            y = zero
+            for i in range(H1):
+                y = vmuladd(y, vsplat(P[OFF_W3 + i]), h[i])
+            r = vmul(vsub(y, xt[YCOL]), valid)  # prediction minus target; 0 in the masked lanes
+            sse = vsum_into(sse, vmul(r, r))
+            if grad:
+                for i in range(H1):
+                    acc[OFF_W3 + i] = vmuladd(acc[OFF_W3 + i], r, h[i])
+                for i in range(H):
+                    M[i] = vwhere_pos(h[i], vmul(r, vsplat(P[OFF_W3 + i])))
+                for i in range(H):
+                    for _ in range(PF_EACH):
+                        if sent < n_ahead:
+                            prefetch(flat, ahead[sent])
+                            sent += 1
+                    m = M[i]
+                    for d in range(NDW):
+                        acc[OFF_W2D + i * NDW + d] = vmuladd(acc[OFF_W2D + i * NDW + d], m, xt[DCOL + d])
+                    if tact:
+                        for j in range(W2E_W):
+                            acc[OFF_W2E + i * W2E_W + j] = vmuladd(acc[OFF_W2E + i * W2E_W + j], m, e[j])
+                if tact:
+                    for j in range(K2):
+                        for _ in range(PF_EACH):
+                            if sent < n_ahead:
+                                prefetch(flat, ahead[sent])
+                                sent += 1
+                        a = zero
                         for i in range(H):
-                            t1 += P[OFF_W2E + i * W2E_W + j] * M[i, q]
-                        s2[q] = t1 if e[j, q] > zero else zero
-                    if j < K:
-                        for c in range(E1):
-                            for q in range(lanes):
-                                acc[j * E1 + c, q] += s2[q] * xt[c, q]
-                    else:
-                        for c in range(E1):
-                            for q in range(lanes):
-                                acc[OFF_A2 + (j - K) * E1 + c, q] += s2[q] * xt[E + c, q]
+                            a = vmuladd(a, vsplat(P[OFF_W2E + i * W2E_W + j]), M[i])
+                        de = vwhere_pos(e[j], a)
+                        if j < K:
+                            for c in range(E1):
+                                acc[j * E1 + c] = vmuladd(acc[j * E1 + c], de, xt[c])
+                        else:
+                            for c in range(E1):
+                                p = OFF_A2 + (j - K) * E1 + c
+                                acc[p] = vmuladd(acc[p], de, xt[E + c])
+            while sent < n_ahead:
+                prefetch(flat, ahead[sent])
+                sent += 1
         if grad:
             scale = np.float32(2.0) / np.float32(n)
             for p in range(NP):
-                s = np.float32(0.0)
-                for q in range(lanes):
-                    s += acc[p, q]
-                G[p] = s * scale
+                G[p] = vsum(acc[p]) * scale
         return sse
 
     return _step
