@@ -1,7 +1,7 @@
-"""The private folder the training kernels cache in, checked so nothing foreign is loaded from it.
+"""The private folder the compiled training step caches in, checked so nothing foreign is loaded from it.
 
-Both kernel caches (the C kernel's ``kernels/``, numba's ``numba/``) live under one cache root and
-are opened by :func:`open_private_dir`:
+numba's cache (``numba/``, see :mod:`pourfeel.estimators.jit`) lives under one cache root and is
+opened by :func:`open_private_dir`:
 
 * every folder on the way to the cache root must be writable by nobody but its owner, and owned
   by this user or root (a sticky folder such as /tmp is fine);
@@ -25,7 +25,7 @@ DIR_FLAGS = os.O_RDONLY | getattr(os, "O_DIRECTORY", 0) | O_NOFOLLOW | O_CLOEXEC
 
 
 class UnsafeCache(Exception):
-    """A folder or file of a kernel cache could have been written by someone else."""
+    """A folder or file of the kernel cache could have been written by someone else."""
 
 
 def cache_root() -> Path:

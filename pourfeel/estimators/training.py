@@ -10,12 +10,11 @@ Three engines (:mod:`pourfeel.estimators.engines`) run exactly that mathematics 
 seed, on the same batches (:mod:`pourfeel.estimators.batching`); they differ only in the order
 of float32 sums: ``"reference"`` (the plain PyTorch loop, the definition), ``"torch"`` (the same
 step with the overhead taken out, PyTorch alone) and ``"fast"`` (default: the gather, forward and
-backward as one compiled function; Adam and the schedule stay torch's). ``"fast"`` uses the C
-kernel of :mod:`pourfeel.estimators.native` where a C compiler works (``POURFEEL_NO_NATIVE=1``
-skips it), else the numba-compiled step of :mod:`pourfeel.estimators.jit`. ``History.engine``
-records which ran (``"native"``, ``"numba"``, ``"torch"`` or ``"reference"``)
-and ``History.warmup_seconds`` what the compiled step cost to get ready (compilation on a
-machine's first run, a cache load after).
+backward as one function compiled by numba, :mod:`pourfeel.estimators.jit`; Adam and the
+schedule stay torch's; no C compiler is needed). ``History.engine`` records which ran
+(``"numba"``, ``"torch"`` or ``"reference"``; ``"fast"`` runs on ``"torch"`` when the data is
+beyond the compiled step's 32-bit row offsets) and ``History.warmup_seconds`` what the compiled
+step cost to get ready (compilation on a machine's first run, a cache load after).
 
 Measured with ``benchmarks/bench_training.py``: see that script for the figures and how to
 reproduce them.
@@ -36,7 +35,7 @@ import torch
 from pourfeel.config import Params, param
 from pourfeel.data import schema
 from pourfeel.errors import DatasetError
-from pourfeel.estimators import jit, native
+from pourfeel.estimators import jit
 from pourfeel.estimators.batching import BatchFeeder, epoch_permutation, run_kernel_epochs
 from pourfeel.estimators.engines import (
     KERNEL_MAX_FLOATS,
@@ -268,9 +267,7 @@ def fit(
                                    time.perf_counter() - t0))
 
     use_kernel = config.engine == "fast" and max(z.shape[0], zv.shape[0]) * Layout(arch).columns <= KERNEL_MAX_FLOATS
-    c_kernel = native.native_kernel(arch) if use_kernel else None
-    hist.engine = ("reference" if config.engine == "reference" else
-                   ("native" if c_kernel else "numba") if use_kernel else "torch")
+    hist.engine = "reference" if config.engine == "reference" else "numba" if use_kernel else "torch"
     if config.engine == "reference":
         zt, yt = torch.from_numpy(z), torch.from_numpy(y)
         zvt, yvt = torch.from_numpy(zv), torch.from_numpy(yv)
@@ -286,9 +283,7 @@ def fit(
         try:
             ready = jit.warmup_seconds(kernel_key(arch)) > 0  # already compiled in this process
             fast: FastTrainer
-            if c_kernel:
-                fast = native.NativeTrainer(arch, z, y, config, state0, c_kernel)
-            elif use_kernel:
+            if use_kernel:
                 fast = NumbaTrainer(arch, z, y, config, state0)
                 if not ready:
                     hist.warmup_seconds = jit.warmup_seconds(kernel_key(arch))
@@ -304,7 +299,7 @@ def fit(
             def val_fn() -> float:
                 return fast.packed_val_loss(packed_val)
 
-            if isinstance(fast, NumbaTrainer | native.NativeTrainer):
+            if isinstance(fast, NumbaTrainer):
                 run_kernel_epochs(fast, n, bs, config.epochs, gen,
                                   lambda e, sse, lr: after_epoch(e, sse, lr, val_fn, save_flat))
             else:

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from numba.core import config as numba_config
 
-from pourfeel.estimators import cachedir, jit, native
+from pourfeel.estimators import cachedir, jit
 from pourfeel.estimators.features import synthetic_trials
 from pourfeel.estimators.networks import arch_for
 from pourfeel.estimators.training import KernelCacheWarning, TrainConfig, train_estimator
@@ -35,8 +35,6 @@ def cache(tmp_path, monkeypatch):
     monkeypatch.setattr(jit, "_warmup", {})
     monkeypatch.setattr(jit, "_notes", {})
     monkeypatch.setattr(jit, "_warned", set())
-    monkeypatch.setenv("POURFEEL_NO_NATIVE", "1")  # training runs the numba step (no C kernel)
-    monkeypatch.setattr(native, "_kernels", {})
     return root
 
 
@@ -127,6 +125,12 @@ def test_a_symlink_inside_the_cache_is_refused(cache, tmp_path):
     target = _plant_index(tmp_path / "elsewhere", tmp_path / "MARKER")
     (cache / "numba" / "link.nbi").symlink_to(target)
     _refused("symbolic link")
+
+
+def test_a_fifo_inside_the_cache_is_refused_without_hanging(cache):
+    jit.cache_dir()
+    os.mkfifo(cache / "numba" / "planted.nbi")  # opening it to read would block
+    _refused("neither a folder nor a regular file")
 
 
 def test_a_symlinked_cache_folder_is_refused(cache, tmp_path):

@@ -6,7 +6,8 @@ import torch
 
 from pourfeel.data import schema
 from pourfeel.errors import ConfigError, DatasetError
-from pourfeel.estimators import jit, native, training
+from pourfeel.estimators import jit, training
+from pourfeel.estimators.engines import kernel_key
 from pourfeel.estimators.features import feature_names, gather_trials, synthetic_trials
 from pourfeel.estimators.networks import arch_for, init_state
 from pourfeel.estimators.training import (
@@ -75,15 +76,10 @@ def test_normalisation_is_fitted_on_training_trials_only(trials):
 
 
 def _trainer(engine, arch, z, y, cfg, state):
-    if engine == "native":
-        kernel = native.native_kernel(arch)
-        if kernel is None:
-            pytest.skip(native.native_kernel_note(arch))
-        return native.NativeTrainer(arch, z, y, cfg, state, kernel)
     return (FastTrainer if engine == "torch" else NumbaTrainer)(arch, z, y, cfg, state)
 
 
-@pytest.mark.parametrize("engine", ["torch", "numba", "native"])
+@pytest.mark.parametrize("engine", ["torch", "numba"])
 @pytest.mark.parametrize("kind", KINDS)
 def test_fast_step_equals_the_reference_loop_step_by_step(kind, engine, trials):
     cfg = TrainConfig(batch_size=300)
@@ -151,7 +147,7 @@ def test_fast_and_reference_runs_end_at_the_same_losses(trials):
         out[engine] = fit(prep.arch, prep.train, prep.val, cfg, seed=4)
     r = out["reference"].history
     assert out["torch"].history.engine == "torch" and r.engine == "reference"
-    assert out["fast"].history.engine in ("native", "numba")
+    assert out["fast"].history.engine == "numba"
     for engine in ("fast", "torch"):
         f = out[engine].history
         np.testing.assert_allclose(f.val_loss, r.val_loss, rtol=1e-4)
@@ -161,17 +157,39 @@ def test_fast_and_reference_runs_end_at_the_same_losses(trials):
             torch.testing.assert_close(out[engine].state[k], out["reference"].state[k], rtol=0, atol=1e-5)
 
 
-def test_without_a_c_compiler_fast_runs_the_numba_step(trials, monkeypatch):
-    monkeypatch.setattr(native, "_kernels", {})
-    monkeypatch.setenv("POURFEEL_NO_NATIVE", "1")
+def test_fast_needs_no_c_compiler(trials, tmp_path, monkeypatch):
+    # nothing to compile C with: no compiler on the PATH, CC naming one that does not exist
+    monkeypatch.setenv("PATH", str(tmp_path))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    monkeypatch.setattr(jit, "_kernels", {})
+    monkeypatch.setattr(jit, "_warmup", {})
+    monkeypatch.setattr(jit, "_notes", {})
     est, hist = train_estimator("proprioceptive", trials, TrainConfig(epochs=2, batch_size=500), seed=0)
-    assert hist.engine == "numba"
-    assert "POURFEEL_NO_NATIVE" in native.native_kernel_note(est.arch)
+    assert hist.engine == "numba" and "numba kernel" in jit.kernel_note(kernel_key(est.arch))
+    ref, _ = train_estimator("proprioceptive", trials, TrainConfig(epochs=2, batch_size=500, engine="torch"), seed=0)
+    for k in est.weights:
+        np.testing.assert_allclose(est.weights[k], ref.weights[k], rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("rows", [1, 5, 16, 17, 47])
+def test_the_compiled_step_on_batches_that_do_not_fill_its_blocks(rows, trials):
+    # the step works in blocks of jit.LN rows; a batch's last block is partly masked
+    cfg = TrainConfig(batch_size=rows)
+    prep = prepare("multimodal", trials, cfg, seed=0)
+    z, y = (a.astype(np.float32) for a in prep.train)
+    state = init_state(prep.arch, 2)
+    ref = ReferenceTrainer(prep.arch, torch.from_numpy(z), torch.from_numpy(y), cfg, state)
+    fast = NumbaTrainer(prep.arch, z, y, cfg, state)
+    idx = torch.randperm(len(y), generator=torch.Generator().manual_seed(rows))[:rows]
+    for _ in range(3):
+        ref.step(idx)
+        fast.step(idx)
+    for name, v in ref.state().items():
+        torch.testing.assert_close(fast.state()[name], v, rtol=0, atol=2e-7)
+    assert fast.end_epoch() == pytest.approx(ref.end_epoch(), rel=1e-5)
 
 
 def test_the_compiled_steps_warm_up_is_measured_once_per_process(trials, monkeypatch):
-    monkeypatch.setattr(native, "_kernels", {})
-    monkeypatch.setenv("POURFEEL_NO_NATIVE", "1")
     monkeypatch.setattr(jit, "_kernels", {})
     monkeypatch.setattr(jit, "_warmup", {})
     monkeypatch.setattr(jit, "_notes", {})
