@@ -6,13 +6,14 @@ On synthetic pour-shaped data the size of the paper's (250 trials; ~504 K traini
    empty cache (a machine's first run) and loading it from that cache (every later run);
 1. equivalence, per estimator: both engines from the same seed on the same batches, (a) the
    parameters after each of the first few optimiser steps, (b) a reduced run of a few epochs
-   over all rows: final validation losses and parameters, and seconds per epoch of each;
+   over all rows: final validation losses and parameters, and seconds per epoch of each
    (engines: ``reference`` = plain loop, ``torch`` = pure-PyTorch fast path, ``fast`` = the
-   C kernel where a C compiler works, else the numba-compiled step; ``POURFEEL_NO_NATIVE=1``
-   for the numba step);
+   numba-compiled step);
 2. the full paper regime (2000 epochs, batch 5000) with the fast engine (or ``--full-engine``),
-   seconds per estimator, of which the compiled step's warm-up; ``--compare-native``: once with
-   the numba step and once with the C kernel, in the same run;
+   seconds per estimator (wall clock, and CPU time of the process), of which the compiled
+   step's warm-up; ``--baseline REV``: right before it, the same run with the pourfeel package
+   of git revision ``REV`` (its ``pourfeel/`` unpacked to a temporary folder and run in a child
+   process), old and new side by side;
 3. the single-sample prediction latency of the controller path (numpy) against torch with
    ``inference_mode``.
 
@@ -21,10 +22,10 @@ Usage::
     python benchmarks/bench_training.py                     # everything (~4 min on 2 cores)
     python benchmarks/bench_training.py --skip-full         # equivalence + latency only
     python benchmarks/bench_training.py --kinds multimodal --epochs 200 --json out.json
-    python benchmarks/bench_training.py --skip-reference --compare-native   # numba vs C, full regime
+    python benchmarks/bench_training.py --skip-reference --baseline main   # full regime, main's engine vs this one
 
-Timings depend on what else runs on the machine; the script prints the idle CPU fraction
-measured just before each timed part.
+Timings depend on what else runs on the machine; the script prints the load average and the
+idle CPU fraction measured just before each timed part.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -42,7 +44,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from pourfeel.estimators import native
 from pourfeel.estimators.features import KINDS, synthetic_trials
 from pourfeel.estimators.networks import Estimator, init_state
 from pourfeel.estimators.training import (
@@ -116,6 +117,50 @@ def jit_warmup(kind: str) -> dict[str, float]:
     return out
 
 
+_BASELINE_CHILD = """
+import json, sys, time
+from pourfeel.estimators.features import synthetic_trials
+from pourfeel.estimators.training import TrainConfig, train_estimator
+kind, n_trials, rows, seed, epochs = sys.argv[1], *map(int, sys.argv[2:6])
+trials = synthetic_trials(n_trials, rows, seed=seed)
+cpu0 = time.process_time()
+est, h = train_estimator(kind, trials, TrainConfig(epochs=epochs), seed=seed)
+print(json.dumps({"seconds": h.seconds, "cpu_seconds": time.process_time() - cpu0, "engine": h.engine,
+                  "steps": h.steps, "warmup_seconds": h.to_json().get("warmup_seconds", 0.0),
+                  "best_epoch": h.best_epoch, "best_val_loss": h.best_val_loss}))
+"""
+
+
+def unpack_baseline(rev: str, into: str) -> str:
+    """The ``pourfeel/`` package of git revision ``rev`` of this repository, unpacked under ``into``."""
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    archive = subprocess.run(["git", "-C", repo, "archive", "--format=tar", rev, "pourfeel"],
+                             capture_output=True, check=False)
+    if archive.returncode != 0:
+        raise SystemExit(f"--baseline {rev}: git archive failed: {archive.stderr.decode().strip()}")
+    subprocess.run(["tar", "-x", "-C", into], input=archive.stdout, check=True)
+    return into
+
+
+def baseline_run(tree: str, kind: str, args: argparse.Namespace) -> dict[str, Any]:
+    """The full regime for ``kind`` with the pourfeel package in ``tree``, in a child process."""
+    env = {**os.environ, "PYTHONPATH": tree, "PYTHONDONTWRITEBYTECODE": "1"}
+    res = subprocess.run([sys.executable, "-c", _BASELINE_CHILD, kind, str(args.trials), str(args.rows_per_trial),
+                          str(args.seed), str(args.epochs)], env=env, cwd=tree, capture_output=True, text=True,
+                         check=False)
+    if res.returncode != 0:
+        raise SystemExit(f"baseline run failed: {res.stderr.strip()[-2000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def load_note() -> str:
+    try:
+        a, b, c = os.getloadavg()
+    except OSError:
+        return "load average unknown"
+    return f"load average {a:.2f} {b:.2f} {c:.2f}"
+
+
 def predict_latency(est: Estimator, n: int = 20000) -> dict[str, dict[str, float]]:
     rng = np.random.default_rng(0)
     xs = rng.normal(size=(256, est.dim)) * est.normalizer.std + est.normalizer.mean
@@ -155,12 +200,15 @@ def main() -> None:
     ap.add_argument("--full-engine", default="fast", choices=["fast", "torch", "reference"],
                     help="engine of the timed full run")
     ap.add_argument("--skip-warmup", action="store_true", help="no compile / cache-load timing")
-    ap.add_argument("--compare-native", action="store_true",
-                    help="full run twice: the numba step (as without a C compiler), then the C kernel")
+    ap.add_argument("--baseline", default=None, metavar="REV",
+                    help="also run the full regime with the pourfeel package of git revision REV (e.g. main)")
     ap.add_argument("--json", type=str, default=None, help="write the results here")
     args = ap.parse_args()
 
-    print(f"torch {torch.__version__}, {os.cpu_count()} CPUs, intra-op threads {torch.get_num_threads()}")
+    print(f"torch {torch.__version__}, {os.cpu_count()} CPUs, intra-op threads {torch.get_num_threads()}, {load_note()}")
+    baseline_tree = None
+    if args.baseline and not args.skip_full:
+        baseline_tree = unpack_baseline(args.baseline, tempfile.mkdtemp(prefix="pourfeel-baseline-"))
     t0 = time.perf_counter()
     trials = synthetic_trials(args.trials, args.rows_per_trial, seed=args.seed)
     print(f"synthetic data: {args.trials} trials x {args.rows_per_trial} rows ({time.perf_counter() - t0:.1f} s)")
@@ -224,43 +272,42 @@ def main() -> None:
                       f"max |param diff| {e['max_abs_param_diff']:.1e}; {e['speedup']:.1f}x the reference's speed")
         if not args.skip_full:
             cfg = TrainConfig(epochs=args.epochs, engine=args.full_engine)
-            # "fast" twice with --compare-native: the numba step (POURFEEL_NO_NATIVE, as on a
-            # machine without a C compiler), then the C kernel where it builds
-            variants = ["numba", "native"] if args.compare_native and args.full_engine == "fast" else [None]
             r["full"] = {}
-            for variant in variants:
-                saved = os.environ.get("POURFEEL_NO_NATIVE")
-                if variant == "numba":
-                    os.environ["POURFEEL_NO_NATIVE"] = "1"
-                elif variant == "native":
-                    os.environ.pop("POURFEEL_NO_NATIVE", None)
-                native._kernels.clear()
-                try:
-                    idle = idle_fraction()
-                    est, h = train_estimator(kind, trials, cfg, seed=args.seed)
-                finally:
-                    if saved is None:
-                        os.environ.pop("POURFEEL_NO_NATIVE", None)
-                    else:
-                        os.environ["POURFEEL_NO_NATIVE"] = saved
-                r["full"][h.engine] = {"epochs": args.epochs, "steps": h.steps, "seconds": h.seconds,
-                                       "engine": h.engine, "warmup_seconds": h.warmup_seconds,
-                                       "best_epoch": h.best_epoch, "best_val_loss": h.best_val_loss,
-                                       "idle_before": idle}
-                print(f"  FULL ({h.engine}) {args.epochs} epochs ({h.steps} steps): {h.seconds:.1f} s "
-                      f"(of which warm-up {h.warmup_seconds:.2f} s) "
-                      f"({h.seconds / h.steps * 1e6:.0f} us/step), best val MSE {h.best_val_loss:.9g} N^2 at epoch "
-                      f"{h.best_epoch} (idle CPU before {idle:.0%})")
-            if len(r["full"]) == 2:
-                a, b = r["full"]["numba"], r["full"]["native"]
-                print(f"  numba vs native: {a['seconds'] / b['seconds']:.2f}x the time, relative best-val difference "
-                      f"{abs(a['best_val_loss'] - b['best_val_loss']) / b['best_val_loss']:.1e}")
+            if baseline_tree:
+                idle, load = idle_fraction(), load_note()
+                b = baseline_run(baseline_tree, kind, args)
+                b.update(idle_before=idle, load_before=load)
+                r["full"]["baseline"] = b
+                print(f"  FULL baseline {args.baseline} ({b['engine']}) {args.epochs} epochs ({b['steps']} steps): "
+                      f"{b['seconds']:.1f} s wall, {b['cpu_seconds']:.1f} s CPU "
+                      f"({b['seconds'] / b['steps'] * 1e6:.0f} us/step), best val MSE {b['best_val_loss']:.9g} N^2 at "
+                      f"epoch {b['best_epoch']} ({load}, idle CPU before {idle:.0%})")
+            idle, load = idle_fraction(), load_note()
+            cpu0 = time.process_time()
+            est, h = train_estimator(kind, trials, cfg, seed=args.seed)
+            cpu = time.process_time() - cpu0
+            f = r["full"]["this"] = {"epochs": args.epochs, "steps": h.steps, "seconds": h.seconds, "cpu_seconds": cpu,
+                                     "engine": h.engine, "warmup_seconds": h.warmup_seconds,
+                                     "best_epoch": h.best_epoch, "best_val_loss": h.best_val_loss,
+                                     "idle_before": idle, "load_before": load}
+            print(f"  FULL ({h.engine}) {args.epochs} epochs ({h.steps} steps): {h.seconds:.1f} s wall, {cpu:.1f} s CPU "
+                  f"(of which warm-up {h.warmup_seconds:.2f} s) "
+                  f"({h.seconds / h.steps * 1e6:.0f} us/step), best val MSE {h.best_val_loss:.9g} N^2 at epoch "
+                  f"{h.best_epoch} ({load}, idle CPU before {idle:.0%})")
+            if "baseline" in r["full"]:
+                b = r["full"]["baseline"]
+                print(f"  this vs baseline: {f['seconds'] / b['seconds']:.2f}x the wall time, "
+                      f"{f['cpu_seconds'] / b['cpu_seconds']:.2f}x the CPU time; relative best-val difference "
+                      f"{abs(f['best_val_loss'] - b['best_val_loss']) / b['best_val_loss']:.1e}, best epoch "
+                      f"{f['best_epoch']} vs {b['best_epoch']}")
         else:
             est, _ = train_estimator(kind, trials, TrainConfig(epochs=1), seed=args.seed)
         lat = predict_latency(est)
         r["predict_one"] = lat
         print("  predict_one: " + "; ".join(f"{k} p50 {v['p50_us']:.1f} us, p99 {v['p99_us']:.1f} us" for k, v in lat.items()))
         results["kinds"][kind] = r
+    if baseline_tree:
+        shutil.rmtree(baseline_tree, ignore_errors=True)
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(results, fh, indent=2)

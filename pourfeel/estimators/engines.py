@@ -402,6 +402,7 @@ class NumbaTrainer(FastTrainer):
         self._sse = 0.0
         self._data_np, self._P_np, self._G_np = self.data.numpy(), self.P.numpy(), self.G.numpy()
         self._val_idx = np.arange(0, dtype=np.int64)
+        self._perm: tuple[torch.Tensor | None, np.ndarray] = (None, self._val_idx)
 
     @property
     def warmup_seconds(self) -> float:
@@ -410,7 +411,11 @@ class NumbaTrainer(FastTrainer):
 
     def step_at(self, perm: torch.Tensor, start: int, n: int) -> None:
         """One optimiser step on training rows ``perm[start : start + n]`` (``perm`` 1-D int64, contiguous)."""
-        self._sse += self._fn(self._data_np, perm.numpy(), start, n, self._P_np, self._G_np, True)
+        held, rows = self._perm
+        if held is not perm:  # one numpy view per epoch's permutation, not one per step
+            rows = perm.numpy()
+            self._perm = (perm, rows)
+        self._sse += self._fn(self._data_np, rows, start, n, self._P_np, self._G_np, True)
         self._adam()
 
     def step(self, idx: torch.Tensor) -> None:
