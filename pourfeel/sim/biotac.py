@@ -57,6 +57,7 @@ import numpy as np
 from pourfeel.config import Params, param
 from pourfeel.errors import ConfigError, PourfeelError
 from pourfeel.robot.base import N_ELECTRODES, N_FINGERS
+from pourfeel.sim import kernels
 from pourfeel.sim.sensors import RowStream, SensorInputError
 
 # --------------------------------------------------------------------------------------------
@@ -235,7 +236,8 @@ class FingertipGrasp:
         ContactError: a non-positive half width, or a contact off the fingertip pad.
     """
 
-    __slots__ = ("params", "half_width_m", "contact_m", "_inv2h", "_k_patch", "_mu", "_g")
+    __slots__ = ("params", "half_width_m", "contact_m", "constants", "_inv2h", "_k_patch", "_mu", "_g", "_lv",
+                 "_split")
 
     def __init__(self, half_width_m: float, offset_along_m: float = 0.0,
                  offset_across_m: float = 0.0, params: ContactParams | None = None) -> None:
@@ -252,6 +254,11 @@ class FingertipGrasp:
         self._k_patch = 3.0 * p.effective_radius_mm * 1e-3 / (4.0 * p.contact_modulus_mpa * 1e6)
         self._mu = p.friction_coeff
         self._g = p.grip_force_n
+        self.constants = np.array([self._g, self._inv2h, self._mu, self._k_patch, *self.contact_m[0],
+                                   *self.contact_m[1]])
+        """The split's constants as :func:`pourfeel.sim.kernels.grasp_split` takes them, shape (10,)."""
+        self._lv = np.zeros(2 * kernels.LOAD_FIELDS)
+        self._split = kernels.kernel("grasp_split")
 
     def loads(self, force_n: np.ndarray | tuple[float, float, float],
               torque_nm: np.ndarray | tuple[float, float, float]) -> FingertipLoads:
@@ -281,36 +288,37 @@ class FingertipGrasp:
             torque_nm = torque_nm.tolist()
         fx, fy, fz = force_n
         tx, ty, tz = torque_nm
-        g, inv2h, mu = self._g, self._inv2h, self._mu
-        n1 = g + 0.5 * fx
-        n2 = g - 0.5 * fx
-        f1y = 0.5 * fy - tz * inv2h
-        f2y = 0.5 * fy + tz * inv2h
-        f1z = 0.5 * fz + ty * inv2h
-        f2z = 0.5 * fz - ty * inv2h
-        m = 0.5 * tx
-        # the object's load on each skin in its BioTac frame (reaction of the finger's force)
-        shear = [(-f1z, -f1y), (-f2z, f2y)]
-        torsion = [m, -m]
-        normal = [0.0, 0.0]
-        radius = [0.0, 0.0]
-        usage = [math.inf, math.inf]
-        for f, n in enumerate((n1, n2)):
-            if n <= 0.0:  # lost contact: this finger carries nothing
-                shear[f] = (0.0, 0.0)
-                torsion[f] = 0.0
-                continue
-            a = (self._k_patch * n) ** (1.0 / 3.0)
-            normal[f] = n
-            radius[f] = a
-            sx, sy = shear[f]
-            usage[f] = (math.sqrt(sx * sx + sy * sy) / (mu * n)
-                        + abs(torsion[f]) / (0.1875 * math.pi * mu * n * a))
-        return FingertipLoads(  # positional: half the cost of keywords, in field order
-            (normal[0], normal[1]), (shear[0], shear[1]), (torsion[0], torsion[1]),
-            self.contact_m, (radius[0], radius[1]), (usage[0], usage[1]),
-            (usage[0] > 1.0, usage[1] > 1.0), ((n1, f1y, f1z), (-n2, f2y, f2z)),
-        )
+        self._split(float(fx), float(fy), float(fz), float(tx), float(ty), float(tz), self.constants, self._lv)
+        return loads_from_vector(self._lv, self.contact_m)
+
+
+def loads_from_vector(lv: np.ndarray, contact_m: tuple | None = None) -> FingertipLoads:
+    """The :class:`FingertipLoads` of a loads vector (:func:`pourfeel.sim.kernels.grasp_split`'s layout)."""
+    v = lv.tolist()
+    b = kernels.LOAD_FIELDS
+    if contact_m is None:
+        contact_m = (tuple(v[4:7]), tuple(v[b + 4:b + 7]))
+    return FingertipLoads(  # positional: half the cost of keywords, in field order
+        (v[0], v[b]), ((v[1], v[2]), (v[b + 1], v[b + 2])), (v[3], v[b + 3]), contact_m, (v[7], v[b + 7]),
+        (v[8], v[b + 8]), (v[9] != 0.0, v[b + 9] != 0.0), ((v[10], v[11], v[12]), (v[b + 10], v[b + 11], v[b + 12])),
+    )
+
+
+def loads_to_vector(loads: FingertipLoads, out: np.ndarray | None = None) -> np.ndarray:
+    """The loads vector (:func:`pourfeel.sim.kernels.grasp_split`'s layout) of ``loads``."""
+    out = np.zeros(2 * kernels.LOAD_FIELDS) if out is None else out
+    b = kernels.LOAD_FIELDS
+    for f in range(2):
+        o = b * f
+        out[o] = loads.normal_n[f]
+        out[o + 1], out[o + 2] = loads.shear_n[f]
+        out[o + 3] = loads.torsion_nm[f]
+        out[o + 4:o + 7] = loads.contact_m[f]
+        out[o + 7] = loads.patch_radius_m[f]
+        out[o + 8] = loads.friction_usage[f]
+        out[o + 9] = 1.0 if loads.slip[f] else 0.0
+        out[o + 10:o + 13] = loads.finger_force_n[f]
+    return out
 
 
 def grasp_contact_loads(force_n: np.ndarray | tuple[float, float, float],
@@ -438,30 +446,18 @@ _NOISE_ROWS = 400
 _DRIFT_UPDATE_S = 0.05
 """The drift term is refreshed every 50 ms (it moves < 0.05 counts meanwhile)."""
 
-_OFF = -1e3
-"""Exponent that switches a term off (exp(-1000) = 0): a finger out of contact."""
 
+def _electrode_table() -> np.ndarray:
+    """Per electrode (19, 6): -2 p (its skin point [mm]), |p|^2, and its normal's (x, y).
 
-def _response_basis() -> np.ndarray:
-    """Matrix H (24, 6 * 19) with v @ H = the 6 rows of exponents / shear weights.
-
-    Rows of the result: Gaussian exponent (finger 1, 2), skew-kernel exponent (1, 2),
-    n_e . shear (1, 2). ``v`` packs per-finger coefficients on the electrode quantities
-    (-2 p_x, -2 p_y, -2 p_z, 1, |p|^2) and (n_x, n_y); see :meth:`BioTacPair._coefficients`.
-    One product gives every squared distance and shear projection at once.
+    With a patch centre c and a Gaussian of variance s2 the exponent -|p - c|^2 / (2 s2) is
+    ``s (-2 p . c) + s |c|^2 + s |p|^2`` with s = -1 / (2 s2): linear in these columns.
     """
     P = ELECTRODE_SKIN_MM
-    q5 = np.vstack([-2.0 * P.T, np.ones(N_ELECTRODES), (P * P).sum(axis=1)])
-    qn = ELECTRODE_NORMALS[:, :2].T
-    H = np.zeros((24, 6 * N_ELECTRODES))
-    for r in range(4):
-        H[5 * r:5 * r + 5, r * N_ELECTRODES:(r + 1) * N_ELECTRODES] = q5
-    for f in range(2):
-        H[20 + 2 * f:22 + 2 * f, (4 + f) * N_ELECTRODES:(5 + f) * N_ELECTRODES] = qn
-    return H
+    return np.ascontiguousarray(np.column_stack([-2.0 * P, (P * P).sum(axis=1), ELECTRODE_NORMALS[:, :2]]))
 
 
-_H = _response_basis()
+_Q = _electrode_table()
 
 
 class BioTacPair:
@@ -505,7 +501,6 @@ class BioTacPair:
         self._rows = RowStream(draw)
         self._drift_t = 0.0
         self._drift_now = np.zeros(shape)
-        self._lo, self._hi = np.zeros(shape), np.full(shape, 4095.0)
         # per-finger constants of the response
         self._lam2 = p.kernel_mm ** 2
         self._lamh2 = p.skew_kernel_mm ** 2
@@ -513,75 +508,23 @@ class BioTacPair:
         self._max_shift = p.max_skin_shift_mm
         self._amp = self._lam2 / (p.normal_stiffness_n_per_mm * p.saturation_mm)
         self._skew = p.skew_mm_per_n / p.saturation_mm
-        # result buffer of the one product per sample, with its views made once
-        ne = N_FINGERS * N_ELECTRODES
-        self._R = np.empty(3 * ne)
-        self._R_exp = self._R[:2 * ne]
-        self._E_gauss = self._R[:ne].reshape(N_FINGERS, N_ELECTRODES)
-        self._E_skew = self._R[ne:2 * ne].reshape(N_FINGERS, N_ELECTRODES)
-        self._shear_dot_n = self._R[2 * ne:].reshape(N_FINGERS, N_ELECTRODES)
+        # the kernels' constants and state (pourfeel.sim.kernels.compression / electrodes)
+        self._K = np.array([self._inv_kt, self._max_shift, self._lam2, self._lamh2, self._amp, self._skew,
+                            p.creep_fraction, p.creep_time_s])
+        self._u = np.zeros(shape)
         # creep: the skin's slow compression state, started at the first contact as if the
         # load had been held long (the grasp is minutes old when the pour starts)
-        self._u_slow: np.ndarray | None = None
-        self._t_last = 0.0
+        self._slow = np.zeros(shape)
+        self._creep_state = np.zeros(2)  # time of the last sample, slow state valid
+        self._lv = np.zeros(2 * kernels.LOAD_FIELDS)
+        self._compress = kernels.kernel("compression")
+        self._kernel = kernels.kernel("electrodes")
 
-    def _coefficients(self, loads: FingertipLoads) -> list[float]:
-        """The 24 per-finger coefficients v of the response (see ``_response_basis``)."""
-        gauss: list[float] = []
-        skew: list[float] = []
-        shear: list[float] = []
-        for f in range(2):
-            n = loads.normal_n[f]
-            if n <= 0.0:
-                gauss += [0.0, 0.0, 0.0, _OFF, 0.0]
-                skew += [0.0, 0.0, 0.0, _OFF, 0.0]
-                shear += [0.0, 0.0]
-                continue
-            sx, sy = loads.shear_n[f]
-            cx, cy, cz = loads.contact_m[f]
-            a = loads.patch_radius_m[f] * 1e3
-            # the skin (and the patch on it) slides with the shear over the fixed electrodes,
-            # linearly at first and at most max_skin_shift_mm (the skin is tethered)
-            shift = math.sqrt(sx * sx + sy * sy) * self._inv_kt
-            k = (self._max_shift * math.tanh(shift / self._max_shift) / shift if shift > 1e-12
-                 else 1.0) * self._inv_kt
-            px = cx * 1e3 + sx * k
-            py = cy * 1e3 + sy * k
-            pz = cz * 1e3
-            cc = px * px + py * py + pz * pz
-            a2 = 0.2 * a * a  # variance of a Hertz pressure disc along one axis
-            s2 = self._lam2 + a2
-            s = -0.5 / s2
-            # peak N / k * lam^2 / s2: the compressed volume grows with N as the patch widens
-            gauss += [s * px, s * py, s * pz, s * cc + math.log(n * self._amp / s2), s]
-            sh = -0.5 / (self._lamh2 + a2)
-            skew += [sh * px, sh * py, sh * pz, sh * cc, sh]
-            shear += [self._skew * sx, self._skew * sy]
-        return gauss + skew + shear
-
-    def _compression(self, loads: FingertipLoads) -> np.ndarray:
+    def _compression(self, lv: np.ndarray) -> np.ndarray:
         """Skin compression over each electrode in units of ``saturation_mm``, shape (2, 19)."""
-        np.dot(np.array(self._coefficients(loads)), _H, self._R)
-        np.exp(self._R_exp, self._R_exp)
-        u = self._E_skew * self._shear_dot_n
-        u += self._E_gauss
+        u = np.empty((N_FINGERS, N_ELECTRODES))
+        self._compress(lv, _Q, self._K, u)
         return u
-
-    def _creep(self, t: float, u: np.ndarray) -> np.ndarray:
-        """Standard linear solid: (1 - c) of the compression follows the load at once, c of it
-        relaxes toward it with ``creep_time_s`` (exact first-order step between samples)."""
-        c = self.params.creep_fraction
-        if c <= 0.0:
-            return u
-        if self._u_slow is None:
-            self._u_slow = u.copy()
-        else:
-            a = 1.0 - math.exp(-max(t - self._t_last, 0.0) / self.params.creep_time_s)
-            self._u_slow += a * (u - self._u_slow)
-        self._t_last = t
-        out = u * (1.0 - c)
-        out += c * self._u_slow
-        return out
 
     def response(self, loads: FingertipLoads | None) -> np.ndarray:
         """Noise-free count *decrease* of each electrode from its resting value, shape (2, 19).
@@ -590,7 +533,7 @@ class BioTacPair:
         """
         if loads is None:
             return np.zeros((N_FINGERS, N_ELECTRODES))
-        return self._gk * np.tanh(self._compression(loads))
+        return self._gk * np.tanh(self._compression(loads_to_vector(loads)))
 
     def sample(self, t: float, loads: FingertipLoads | None) -> np.ndarray:
         """One 100 Hz reading of both BioTacs.
@@ -603,6 +546,11 @@ class BioTacPair:
         Returns:
             Electrode counts, shape (2, 19), dtype int16, integers in [0, 4095].
         """
+        return self.sample_vector(t, None if loads is None else loads_to_vector(loads, self._lv))
+
+    def sample_vector(self, t: float, lv: np.ndarray | None) -> np.ndarray:
+        """:meth:`sample` for loads given as a loads vector (:func:`pourfeel.sim.kernels.grasp_split`),
+        or None for no contact."""
         if not t >= 0.0:
             raise SensorInputError(f"BioTac sample time must be >= 0 s, got {t}")
         if abs(t - self._drift_t) > _DRIFT_UPDATE_S:
@@ -610,18 +558,13 @@ class BioTacPair:
             self._drift_t = t
         rows = self._rows
         pos = rows._pos  # inlined fast path of RowStream.take
-        if pos < rows._buf.shape[0]:
+        buf = rows._buf
+        if pos < buf.shape[0]:
             rows._pos = pos + 1
-            x = rows._buf[pos] + self._drift_now
         else:
-            x = rows.take(1)[0] + self._drift_now
-        if loads is not None:
-            u = self._creep(t, self._compression(loads))
-            np.tanh(u, u)
-            u *= self._gk
-            x -= u
-        else:
-            self._u_slow = None
-        np.maximum(x, self._lo, out=x)  # array bounds: a Python scalar operand costs more
-        np.minimum(x, self._hi, out=x)
-        return x.astype(np.int16)
+            buf, pos = rows.take(1), 0
+        out = np.empty((N_FINGERS, N_ELECTRODES), dtype=np.int16)
+        contact = lv is not None
+        self._kernel(lv if contact else self._lv, contact, float(t), buf, pos, self._drift_now, self._gk, _Q,
+                     self._K, self._u, self._slow, self._creep_state, out)
+        return out

@@ -30,6 +30,7 @@ import scipy.signal
 from pourfeel.config import Params, param
 from pourfeel.errors import PourfeelError
 from pourfeel.robot.base import N_JOINTS
+from pourfeel.sim import kernels
 
 N_LARGE_JOINTS = 4
 """Joints 1-4 carry the large actuator (Gen3 39 N m, FR3 87 N m), joints 5-7 the small one (9 / 12 N m)."""
@@ -281,32 +282,13 @@ class JointTorqueSensors:
         self._fv = _per_joint(p.friction_viscous_nms)
         self._inv_vs = 1.0 / p.friction_smooth_radps
 
-        # Fused per-block terms. x = [q (7), dq (7), 1] -> y = x @ Kx = [k q + phi (21),
-        # dq / v_s (7), dq (7)]; sin and tanh in place; then [y, 1, f] @ W gives
-        # ripple + friction + knot_i + f * (knot_{i+1} - knot_i).
-        Kx = np.zeros((15, 35))
-        for j in range(N_JOINTS):
-            for h in range(3):
-                Kx[j, 3 * j + h] = self._ripple_k[h]
-                Kx[14, 3 * j + h] = phase[j, h]
-            Kx[7 + j, 21 + j] = self._inv_vs
-            Kx[7 + j, 28 + j] = 1.0
-        W = np.zeros((37, N_JOINTS))
-        for j in range(N_JOINTS):
-            W[3 * j:3 * j + 3, j] = amp[j]
-        W[21:28] = np.diag(self._fc)
-        W[28:35] = np.diag(self._fv)
-        self._Kx, self._W = Kx, W
-        self._x = np.zeros(15)
-        self._x[14] = 1.0
-        self._y = np.zeros(37)
-        self._y[35] = 1.0
+        # Per-joint constants of the compiled block (see pourfeel.sim.kernels.torque_block):
+        # gain, ripple amplitudes and phases, Coulomb and viscous friction; harmonics and 1 / v_s.
+        self._P = np.ascontiguousarray(np.column_stack([gain, amp, phase, self._fc, self._fv]))
+        self._kr = np.array([*self._ripple_k, self._inv_vs])
         self._knot = -1
-        # views made once: creating a slice costs as much as a small ufunc call
-        self._xq, self._xdq = self._x[:7], self._x[7:14]
-        self._y35, self._ysin, self._ytanh = self._y[:35], self._y[:21], self._y[21:28]
-        self._tiles: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._knot_views: list[np.ndarray] = []
+        self._eye: dict[int, np.ndarray] = {}
+        self._kernel = kernels.kernel("torque_block")
 
         noise = _per_joint(p.noise_std_nm)
         self._noise = (RowStream(_white(noise_rng, noise, int(_NOISE_BLOCK_S * 1000)))
@@ -373,24 +355,14 @@ class JointTorqueSensors:
         i = int(x)
         if i != self._knot or not tm >= 0.0:
             i, _ = self._locate(tm)
+            self._knot = i
         f = x - i
         if q.shape == (N_JOINTS,) and dq.shape == (N_JOINTS,):
-            # Fast path: everything per block is one product, already tiled to (n, 7) so that
-            # no operation below broadcasts (a broadcast costs twice a same-shape operation).
-            tiles = self._tiles.get(n)
-            if tiles is None:
-                tiles = self._make_tiles(n)
-            if i != self._knot:
-                self._set_knot(i)
-            self._xq[...] = q
-            self._xdq[...] = dq
-            np.dot(self._x, self._Kx, out=self._y35)
-            np.sin(self._ysin, self._ysin)
-            np.tanh(self._ytanh, self._ytanh)
-            self._y[36] = f
-            gain_n, wt_n = tiles
-            out = tau_true * gain_n
-            out += wt_n.dot(self._y).reshape(n, N_JOINTS)
+            eye = self._eye.get(n)
+            if eye is None:  # an identity interpolation passes tau_true through exactly
+                eye = self._eye[n] = np.eye(n)
+            return self._block(eye, np.ascontiguousarray(tau_true, dtype=float),
+                               np.ascontiguousarray(q, dtype=float), np.ascontiguousarray(dq, dtype=float), i, f)
         elif q.shape in ((N_JOINTS,), (n, N_JOINTS)) and dq.shape in ((N_JOINTS,), (n, N_JOINTS)):
             k = self._knots
             out = tau_true * self.truth.gain
@@ -408,23 +380,41 @@ class JointTorqueSensors:
                 out += noise.take(n)
         return out
 
-    def _make_tiles(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """Gains tiled to (n, 7) and W^T tiled to (n * 7, 37) for blocks of n samples."""
-        wt = np.tile(self._W.T, (n, 1))
-        knots = wt[:, 35:37].reshape(n, N_JOINTS, 2)  # a view: the knot columns per sample
-        assert np.shares_memory(knots, wt)
-        tiles = (np.tile(self.truth.gain, (n, 1)), wt)
-        self._tiles[n] = tiles
-        self._knot_views.append(knots)
-        return tiles
+    def measure_interpolated(self, t: np.ndarray, weights: np.ndarray, tau_steps: np.ndarray,
+                             q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        """:meth:`measure` of ``tau_true = weights @ tau_steps`` (the world's physics steps'
+        torques, ``tau_steps`` (k, 7), interpolated to the samples by ``weights`` (n, k)), with
+        ``q`` and ``dq`` of shape (7,) held for the block; the product is part of the kernel."""
+        tm = 0.5 * (float(t[0]) + float(t[-1]))
+        x = tm * _INV_KNOT
+        i = int(x)
+        if i != self._knot or not tm >= 0.0:
+            i, _ = self._locate(tm)
+            self._knot = i
+        return self._block(weights, tau_steps, q, dq, i, x - i)
 
-    def _set_knot(self, i: int) -> None:
-        """Point the fused product at drift knots i, i + 1."""
-        self._W[35] = self._knots[i]
-        self._W[36] = self._knots[i + 1] - self._knots[i]
-        for view in self._knot_views:
-            view[...] = self._W[35:37].T
-        self._knot = i
+    def _block(self, w: np.ndarray, tau: np.ndarray, q: np.ndarray, dq: np.ndarray, i: int,
+               f: float) -> np.ndarray:
+        n = w.shape[0]
+        out = np.empty((n, N_JOINTS))
+        noise = self._noise
+        if noise is None:
+            buf, pos = self._no_noise(n), 0
+        else:
+            pos = noise._pos  # inlined fast path of RowStream.take (a method call costs ~0.5 us)
+            buf = noise._buf
+            if pos + n <= buf.shape[0]:
+                noise._pos = pos + n
+            else:
+                buf, pos = noise.take(n), 0
+        self._kernel(w, tau, self._P, self._kr, q, dq, self._knots, i, f, buf, pos, out)
+        return out
+
+    def _no_noise(self, n: int) -> np.ndarray:
+        z = self._eye.get(-n)
+        if z is None:
+            z = self._eye[-n] = np.zeros((n, N_JOINTS))
+        return z
 
 
 # --------------------------------------------------------------------------------------------
@@ -535,25 +525,15 @@ class LowPass:
 
 
 class _PlateBlock:
-    """Buffers and the precomputed matrix for one block length and output phase.
+    """The precomputed matrix and output rows for one block length and output phase."""
 
-    Z = [filter state (s rows); inputs (n rows)] with six columns laid out like the output
-    (only Fz, Tx, Ty carry signal, the others stay zero), so ``G @ Z`` is directly the signal
-    part of the output rows (m) over the new state (s). All views are made once.
-    """
-
-    __slots__ = ("G", "idx", "m", "Z", "Zs", "Uz", "Utx", "Uty", "R", "Rm", "Rs")
+    __slots__ = ("G", "idx", "m")
 
     def __init__(self, lowpass: LowPass, n: int, idx: np.ndarray) -> None:
-        s = lowpass.A.shape[0]
-        self.G = lowpass.block_matrix(n, idx)
-        self.idx = idx
+        # the state columns and the input columns of G (only Fz, Tx, Ty carry signal)
+        self.G = np.ascontiguousarray(lowpass.block_matrix(n, idx))
+        self.idx = np.ascontiguousarray(idx, dtype=np.int64)
         self.m = int(idx.shape[0])
-        self.Z = np.zeros((s + n, 6))
-        self.Zs = self.Z[:s]
-        self.Uz, self.Utx, self.Uty = self.Z[s:, 2], self.Z[s:, 3], self.Z[s:, 4]
-        self.R = np.zeros((self.m + s, 6))
-        self.Rm, self.Rs = self.R[:self.m], self.R[self.m:]
 
 
 class ForceTorquePlate:
@@ -571,7 +551,8 @@ class ForceTorquePlate:
     input sample (200 Hz) is reported, at that sample's time.
 
     Cost: noise and drift are pre-filtered a few seconds at a time; a block of n inputs costs
-    one (m + s) x (s + n) @ (s + n) x 6 product (``LowPass.block_matrix``).
+    one compiled (m + s) x (s + n) product on the three loaded channels
+    (``LowPass.block_matrix``, :func:`pourfeel.sim.kernels.plate_block`).
     """
 
     def __init__(self, params: FTPlateParams, rng: np.random.Generator) -> None:
@@ -606,8 +587,13 @@ class ForceTorquePlate:
         self._rows = RowStream(draw)
         self._k = 0
         self._blocks: dict[tuple[int, int], _PlateBlock] = {}
-        self._cur: _PlateBlock | None = None
-        self._last: tuple[np.ndarray, np.ndarray] | None = None
+        # the filter state of the loaded channels (Fz, Tx, Ty), and scratch for the kernel
+        self._state = np.zeros((self._s, 3))
+        self._scratch = np.zeros((self._s, 3))
+        self._last = np.zeros(6)
+        self._has_output = False
+        self._oxy = np.zeros((1, 2))
+        self._kernel = kernels.kernel("plate_block")
 
     def _block(self, n: int) -> _PlateBlock:
         key = (n, self._k % self._decim)
@@ -616,10 +602,6 @@ class ForceTorquePlate:
             first = (self._decim - 1 - key[1]) % self._decim
             blk = _PlateBlock(self.filter, n, np.arange(first, n, self._decim))
             self._blocks[key] = blk
-        if blk is not self._cur:  # carry the filter state over from the previous block shape
-            if self._cur is not None:
-                blk.Zs[...] = self._cur.Rs
-            self._cur = blk
         return blk
 
     def measure(self, t: np.ndarray, load_n: np.ndarray,
@@ -641,36 +623,35 @@ class ForceTorquePlate:
         if load_n.shape != (n,):
             raise SensorInputError(f"load_n must have shape ({n},) to match t, got {load_n.shape}")
         blk = self._block(n)
-        blk.Uz[...] = load_n
         if type(load_xy_m) is tuple or np.shape(load_xy_m) == (2,):
-            np.multiply(load_n, load_xy_m[1], blk.Utx)
-            np.multiply(load_n, -load_xy_m[0], blk.Uty)
+            oxy = self._oxy
+            oxy[0, 0] = load_xy_m[0]
+            oxy[0, 1] = load_xy_m[1]
         elif np.shape(load_xy_m) == (n, 2):
-            np.multiply(load_n, load_xy_m[:, 1], blk.Utx)
-            np.multiply(load_n, load_xy_m[:, 0], blk.Uty)
-            np.negative(blk.Uty, blk.Uty)
+            oxy = np.ascontiguousarray(load_xy_m, dtype=float)
         else:
             raise SensorInputError(
                 f"load_xy_m must have shape (2,) or ({n}, 2), got {np.shape(load_xy_m)}")
-        np.dot(blk.G, blk.Z, blk.R)
-        blk.Zs[...] = blk.Rs
         self._k += n
         stream, m = self._rows, blk.m
         pos = stream._pos  # inlined fast path of RowStream.take
-        if pos + m <= stream._buf.shape[0]:
+        buf = stream._buf
+        if pos + m <= buf.shape[0]:
             stream._pos = pos + m
-            rows = stream._buf[pos:pos + m]
         else:
-            rows = stream.take(m)
+            buf, pos = stream.take(m), 0
+        out = np.empty((m, 6))
+        out_t = np.empty(m)
+        self._kernel(blk.G, self._state, self._scratch, np.ascontiguousarray(load_n, dtype=float), oxy, buf, pos,
+                     np.ascontiguousarray(t, dtype=float), blk.idx, out, out_t, self._last)
         if m:
-            self._last = (rows, blk.Rm)
-        return t[blk.idx], rows + blk.Rm
+            self._has_output = True
+        return out_t, out
 
     def tare(self) -> None:
         """Zero every channel at the latest reading (what the sensor's bias command does)."""
-        if self._last is not None:
-            rows, sig = self._last
-            self._rows.shift(-(rows[-1] + sig[-1]))
+        if self._has_output:
+            self._rows.shift(-self._last)
 
     def step_response(self, duration_s: float = 3.0,
                       amplitude_n: float = 1.0) -> tuple[np.ndarray, np.ndarray]:

@@ -38,6 +38,7 @@ from pourfeel.sim.arm import ArmPerturbation, PerturbationParams
 from pourfeel.sim.arms import ARM_NAMES, ArmChoiceParams, arm_spec, check_arm_name, joint_names_in
 from pourfeel.sim.biotac import BioTacPair, BioTacParams, ContactParams, FingertipGrasp
 from pourfeel.sim.container import Container, ContainerParams
+from pourfeel.sim import kernels
 from pourfeel.sim.ik import waypoints
 from pourfeel.sim.liquid import Liquid, LiquidParams, ReceiverGeometry
 from pourfeel.sim.scene import (
@@ -300,8 +301,12 @@ class SimCell:
         self._omega_lagged = 0.0
         self._omega = 0.0
         self._q7_target = self.q_upright[WRIST_JOINT]
-        self._com_hist: list = [None, None]
+        # the held mass's centre at the last two ticks and how many are known (for its acceleration)
+        self._com_hist = np.zeros(7)
         self._cup_mass = float(m.body_mass[m.body('cup').id])
+        self._held_ids = np.array([self._grasp_site, self._liquid_body, self._cup_body], dtype=np.int64)
+        self._loads = np.zeros(2 * kernels.LOAD_FIELDS)
+        self._held_split = kernels.kernel("held_wrench_split")
         self.info = TickInfo()
         n_ms = max(1, int(round(self.dt / 1e-3)))
         self._ms = np.arange(1, n_ms + 1) * (self.dt / n_ms)
@@ -453,11 +458,10 @@ class SimCell:
         t0 = self.t - self.dt
         # 1 kHz true torques, linearly interpolated between the physics steps' values (2 ms
         # apart by default); each 1 ms sample then gets its own sensor error and noise.
-        tau_true = self._interp_w @ self._tau_sub
         tau_t = t0 + self._ms
-        q = d.qpos[self._qadr].copy()
-        dq = d.qvel[self._vadr].copy()
-        tau = self.torque_sensors.measure(tau_t, tau_true, q, dq)
+        q = d.qpos[self._qadr]
+        dq = d.qvel[self._vadr]
+        tau = self.torque_sensors.measure_interpolated(tau_t, self._interp_w, self._tau_sub, q, dq)
         step = self._last_liquid
         load = step.receiver_load_n
         n = load.shape[0]
@@ -469,7 +473,7 @@ class SimCell:
             off = (float(lxy[0] - self.location_xy[0]), float(lxy[1] - self.location_xy[1]))
         ft_t, ft = self.ft.measure(ft_in_t, load, off)
         if self.tactile:
-            bt = self.biotac.sample(self.t, self._fingertip_loads())[None]
+            bt = self.biotac.sample_vector(self.t, self._fingertip_loads())[None]
             bt_t = np.array([self.t])
         else:
             bt, bt_t = _NO_BIOTAC, _NO_T
@@ -481,42 +485,14 @@ class SimCell:
         self._last_snapshot = snap
         return snap
 
-    def _fingertip_loads(self):
-        """Wrench the gripper applies to cup + water, in the grasp frame (quasi-static + slosh).
-
-        Plain float arithmetic: numpy's small-array overhead would dominate this 100 Hz path.
-        """
+    def _fingertip_loads(self) -> np.ndarray:
+        """Wrench the gripper applies to cup + water, in the grasp frame (quasi-static + slosh),
+        split over the fingertips: the loads vector of :func:`pourfeel.sim.kernels.grasp_split`
+        (``biotac.loads_from_vector`` makes it a :class:`~pourfeel.sim.biotac.FingertipLoads`)."""
         d = self.data
-        # .tolist() once per array: element access on numpy arrays would cost more than the math
-        Rg = d.site_xmat[self._grasp_site].tolist()
-        pgx, pgy, pgz = d.site_xpos[self._grasp_site].tolist()
-        b, cup = self._liquid_body, self._cup_body
-        m_l = float(self.model.body_mass[b])
-        m_c = self._cup_mass
-        mt = m_l + m_c
-        lx, ly, lz = d.xipos[b].tolist()
-        cx, cy, cz = d.xipos[cup].tolist()
-        # held mass at its combined centre of mass; the water's moves with the surface
-        com = ((lx * m_l + cx * m_c) / mt, (ly * m_l + cy * m_c) / mt, (lz * m_l + cz * m_c) / mt)
-        fx, fy, fz = 0.0, 0.0, mt * GRAVITY
-        h = self._com_hist
-        if h[1] is not None:
-            # inertial part from the centre of mass's acceleration (second difference of ticks)
-            k = mt / (self.dt * self.dt)
-            fx += k * (com[0] - 2 * h[1][0] + h[0][0])
-            fy += k * (com[1] - 2 * h[1][1] + h[0][1])
-            fz += k * (com[2] - 2 * h[1][2] + h[0][2])
-        h[0], h[1] = (h[1] if h[1] is not None else com), com
-        ax, ay, az = self.data.xfrc_applied[cup, :3].tolist()
-        fx, fy, fz = fx - ax, fy - ay, fz - az
-        rx, ry, rz = com[0] - pgx, com[1] - pgy, com[2] - pgz
-        tx, ty, tz = ry * fz - rz * fy, rz * fx - rx * fz, rx * fy - ry * fx
-        # world -> grasp frame: R^T v (site_xmat is row-major, columns are the frame axes)
-        f_g = (Rg[0] * fx + Rg[3] * fy + Rg[6] * fz, Rg[1] * fx + Rg[4] * fy + Rg[7] * fz,
-               Rg[2] * fx + Rg[5] * fy + Rg[8] * fz)
-        t_g = (Rg[0] * tx + Rg[3] * ty + Rg[6] * tz, Rg[1] * tx + Rg[4] * ty + Rg[7] * tz,
-               Rg[2] * tx + Rg[5] * ty + Rg[8] * tz)
-        return self.fingertips.loads(f_g, t_g)
+        self._held_split(d.site_xmat, d.site_xpos, d.xipos, d.xfrc_applied, self.model.body_mass, self._held_ids,
+                         self._cup_mass, self.dt, GRAVITY, self._com_hist, self.fingertips.constants, self._loads)
+        return self._loads
 
     def tick(self) -> SensorSnapshot:
         """Advance one control period and return the sensor samples it produced."""

@@ -1,0 +1,423 @@
+"""The simulator's per-tick arithmetic compiled with numba (MuJoCo stays the rigid-body engine).
+
+Each kernel replaces a run of small numpy calls on 7-, 19- or 38-vectors whose cost was
+Python's, not the arithmetic's (``benchmarks/bench_sim.py`` measures both):
+
+* :func:`torque_block`: the seven joint torque sensors' 10 ms block (interpolation of the
+  physics steps' torques to 1 kHz, gain, ripple, friction, drift, noise);
+* :func:`plate_block`: the F/T plate's internal low-pass over one block and its 200 Hz output;
+* :func:`grasp_split` and :func:`held_wrench_split`: the wrench on the held cup and its split
+  over the two fingertips (plain float arithmetic, the same operations in the same order as
+  the Python it replaced: bit for bit);
+* :func:`electrodes`: the 38 BioTac electrodes of one 100 Hz sample (skin compression
+  (:func:`compression`), creep, saturation, counts).
+
+The sensor classes keep their state in preallocated arrays and pass them in; the kernels write
+into them. ``exp``/``tanh``/``sin`` come from the C library here and from numpy's own vector
+code before, and sums run in program order instead of BLAS's: readings agree with the numpy
+arithmetic to a few 1e-16 relative (``tests/sim/test_kernels.py`` states the tolerances).
+
+The machine code is kept in numba's on-disk cache (the equivalent of ``cache=True``, pinned to
+pourfeel's checked private folder, the one the training kernel uses:
+:func:`pourfeel.estimators.jit.usable_cache_dir`); where that folder is not safe the kernels are
+compiled in memory for the run, after one warning. Compilation happens on first use of each
+kernel, not at import; :func:`warmup_seconds` says what it cost in this process.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numba
+import numpy as np
+from llvmlite import ir
+from numba import types as nt
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+_f8, _i8, _i2 = nt.float64, nt.int64, nt.int16
+_A1 = _f8[::1]
+_A2 = _f8[:, ::1]
+
+
+
+
+@intrinsic
+def _fma(typingctx: Any, a: Any, b: Any, c: Any) -> Any:
+    """``a * b + c`` rounded once (a fused multiply-add)."""
+    sig = nt.float64(nt.float64, nt.float64, nt.float64)
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        d = ir.DoubleType()
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(d, [d, d, d]), "llvm.fma.f64")
+        return builder.call(fn, args)
+
+    return sig, codegen
+
+
+# ------------------------------------------------------------------------ joint torque sensors
+
+
+def _torque_block(W: np.ndarray, T: np.ndarray, P: np.ndarray, kr: np.ndarray, q: np.ndarray,
+                  dq: np.ndarray, knots: np.ndarray, i: int, f: float, noise: np.ndarray, pos: int,
+                  out: np.ndarray) -> None:
+    """``out = (W @ T) * gain + ripple(q) + friction(dq) + drift + noise[pos:pos + n]``.
+
+    ``W`` (n, k) @ ``T`` (k, 7) is the block's true torque (the world's interpolation of its
+    physics steps; an identity ``W`` passes ``T`` through exactly). ``P`` (7, 9) per joint:
+    gain, the three ripple amplitudes and phases, Coulomb and viscous friction; ``kr`` (4,): the
+    three ripple harmonics and 1 / v_s. Drift: knots ``i``, ``i + 1`` at fraction ``f``.
+    """
+    n = out.shape[0]
+    k = W.shape[1]
+    for j in range(7):
+        qj = q[j]
+        dqj = dq[j]
+        r = (P[j, 1] * math.sin(kr[0] * qj + P[j, 4]) + P[j, 2] * math.sin(kr[1] * qj + P[j, 5])
+             + P[j, 3] * math.sin(kr[2] * qj + P[j, 6]))
+        r += P[j, 7] * math.tanh(dqj * kr[3]) + P[j, 8] * dqj
+        r += knots[i, j] + f * (knots[i + 1, j] - knots[i, j])
+        g = P[j, 0]
+        for s in range(n):
+            tt = 0.0
+            for c in range(k):
+                tt += W[s, c] * T[c, j]
+            out[s, j] = tt * g + r + noise[pos + s, j]
+
+
+# --------------------------------------------------------------------------------- F/T plate
+
+
+def _plate_block(G: np.ndarray, state: np.ndarray, scratch: np.ndarray, load: np.ndarray,
+                 oxy: np.ndarray, rows: np.ndarray, pos: int, t: np.ndarray, idx: np.ndarray,
+                 out: np.ndarray, out_t: np.ndarray, last: np.ndarray) -> None:
+    """One block of the plate's low-pass: ``G @ [state; inputs]`` (see ``LowPass.block_matrix``).
+
+    Channels Fz, Tx, Ty carry the load (``load``, ``load * y``, ``-load * x`` with the offset
+    ``oxy`` (1, 2) held for the block or (n, 2) per sample); ``state`` (s, 3) is advanced in
+    place. ``out`` (m, 6) = noise/drift rows ``rows[pos:pos + m]`` plus the signal; ``out_t`` the
+    output times ``t[idx]``; ``last`` (6,) the last output row (kept for ``tare``).
+    """
+    m = out.shape[0]
+    s = state.shape[0]
+    n = load.shape[0]
+    per = oxy.shape[0] > 1
+    for r in range(m + s):
+        # in column order with fused multiply-adds: what the x86-64 BLAS (OpenBLAS, FMA) does
+        # for this product, so the readings are bit for bit those of numpy's matrix product there
+        a0 = 0.0
+        a1 = 0.0
+        a2 = 0.0
+        for c in range(s):
+            g = G[r, c]
+            a0 = _fma(g, state[c, 0], a0)
+            a1 = _fma(g, state[c, 1], a1)
+            a2 = _fma(g, state[c, 2], a2)
+        for c in range(n):
+            g = G[r, s + c]
+            u = load[c]
+            o = c if per else 0
+            a0 = _fma(g, u, a0)
+            a1 = _fma(g, u * oxy[o, 1], a1)
+            a2 = _fma(g, u * -oxy[o, 0], a2)
+        if r < m:
+            out[r, 0] = rows[pos + r, 0]
+            out[r, 1] = rows[pos + r, 1]
+            out[r, 2] = rows[pos + r, 2] + a0
+            out[r, 3] = rows[pos + r, 3] + a1
+            out[r, 4] = rows[pos + r, 4] + a2
+            out[r, 5] = rows[pos + r, 5]
+            out_t[r] = t[idx[r]]
+        else:
+            scratch[r - m, 0] = a0
+            scratch[r - m, 1] = a1
+            scratch[r - m, 2] = a2
+    for c in range(s):
+        state[c, 0] = scratch[c, 0]
+        state[c, 1] = scratch[c, 1]
+        state[c, 2] = scratch[c, 2]
+    if m:
+        for c in range(6):
+            last[c] = out[m - 1, c]
+
+
+# ------------------------------------------------------------------------- fingertip contacts
+
+LOAD_FIELDS = 13
+"""Values per finger in a loads vector (see :func:`grasp_split`)."""
+
+
+def _grasp_split(fx: float, fy: float, fz: float, tx: float, ty: float, tz: float,
+                 C: np.ndarray, out: np.ndarray) -> None:
+    """Split a grasp-frame wrench over the two fingertips (``FingertipGrasp.loads``'s mechanics).
+
+    ``C`` (10,): squeeze G, 1 / (2 h), mu, the Hertz patch constant, then both contact points
+    (6, BioTac frames [m]). ``out`` (26,): per finger ``f`` at ``13 f``: normal, shear (x, y),
+    torsion, contact (3), patch radius, friction usage, slip (1.0 / 0.0), the finger's force on
+    the object (3).
+    """
+    g = C[0]
+    inv2h = C[1]
+    mu = C[2]
+    kp = C[3]
+    n1 = g + 0.5 * fx
+    n2 = g - 0.5 * fx
+    f1y = 0.5 * fy - tz * inv2h
+    f2y = 0.5 * fy + tz * inv2h
+    f1z = 0.5 * fz + ty * inv2h
+    f2z = 0.5 * fz - ty * inv2h
+    m = 0.5 * tx
+    for f in range(2):
+        b = LOAD_FIELDS * f
+        if f == 0:
+            n, sx, sy, tor = n1, -f1z, -f1y, m
+            out[b + 10], out[b + 11], out[b + 12] = n1, f1y, f1z
+        else:
+            n, sx, sy, tor = n2, -f2z, f2y, -m
+            out[b + 10], out[b + 11], out[b + 12] = -n2, f2y, f2z
+        out[b + 4] = C[4 + 3 * f]
+        out[b + 5] = C[5 + 3 * f]
+        out[b + 6] = C[6 + 3 * f]
+        if n <= 0.0:  # lost contact: this finger carries nothing
+            out[b] = 0.0
+            out[b + 1] = 0.0
+            out[b + 2] = 0.0
+            out[b + 3] = 0.0
+            out[b + 7] = 0.0
+            out[b + 8] = math.inf
+            out[b + 9] = 1.0
+            continue
+        a = (kp * n) ** (1.0 / 3.0)
+        usage = math.sqrt(sx * sx + sy * sy) / (mu * n) + abs(tor) / (0.1875 * math.pi * mu * n * a)
+        out[b] = n
+        out[b + 1] = sx
+        out[b + 2] = sy
+        out[b + 3] = tor
+        out[b + 7] = a
+        out[b + 8] = usage
+        out[b + 9] = 1.0 if usage > 1.0 else 0.0
+
+
+def _held_wrench_split(xmat: np.ndarray, xpos: np.ndarray, xipos: np.ndarray, xfrc: np.ndarray,
+                       body_mass: np.ndarray, ids: np.ndarray, m_c: float, dt: float, gravity: float,
+                       hist: np.ndarray, C: np.ndarray, out: np.ndarray) -> None:
+    """The wrench the gripper applies to cup + water (grasp frame), split over the fingertips.
+
+    Quasi-static weight of the held mass at its combined centre of mass, plus its inertia from
+    the second difference of that centre over the last ticks (``hist`` (7,): the two previous
+    centres and how many are known), minus the forces the world applies to the cup itself
+    (``xfrc``: slosh and jet). ``ids``: grasp site, liquid body, cup body. ``out`` as
+    :func:`grasp_split`.
+    """
+    gs = ids[0]
+    b = ids[1]
+    cup = ids[2]
+    m_l = body_mass[b]
+    mt = m_l + m_c
+    cx = (xipos[b, 0] * m_l + xipos[cup, 0] * m_c) / mt
+    cy = (xipos[b, 1] * m_l + xipos[cup, 1] * m_c) / mt
+    cz = (xipos[b, 2] * m_l + xipos[cup, 2] * m_c) / mt
+    fx = 0.0
+    fy = 0.0
+    fz = mt * gravity
+    if hist[6] >= 2.0:
+        k = mt / (dt * dt)
+        fx += k * (cx - 2 * hist[3] + hist[0])
+        fy += k * (cy - 2 * hist[4] + hist[1])
+        fz += k * (cz - 2 * hist[5] + hist[2])
+    if hist[6] >= 1.0:
+        hist[0], hist[1], hist[2] = hist[3], hist[4], hist[5]
+    else:
+        hist[0], hist[1], hist[2] = cx, cy, cz
+    hist[3], hist[4], hist[5] = cx, cy, cz
+    hist[6] = 2.0
+    fx, fy, fz = fx - xfrc[cup, 0], fy - xfrc[cup, 1], fz - xfrc[cup, 2]
+    rx, ry, rz = cx - xpos[gs, 0], cy - xpos[gs, 1], cz - xpos[gs, 2]
+    tx, ty, tz = ry * fz - rz * fy, rz * fx - rx * fz, rx * fy - ry * fx
+    R = xmat[gs]
+    _grasp_split_jit(R[0] * fx + R[3] * fy + R[6] * fz, R[1] * fx + R[4] * fy + R[7] * fz,
+                     R[2] * fx + R[5] * fy + R[8] * fz, R[0] * tx + R[3] * ty + R[6] * tz,
+                     R[1] * tx + R[4] * ty + R[7] * tz, R[2] * tx + R[5] * ty + R[8] * tz, C, out)
+
+
+# ---------------------------------------------------------------------------- BioTac electrodes
+
+
+def _compression(lv: np.ndarray, Q: np.ndarray, K: np.ndarray, u: np.ndarray) -> None:
+    """Skin compression over each electrode in units of the saturation depth, into ``u`` (2, 19).
+
+    ``lv``: loads vector of :func:`grasp_split`; ``Q`` (19, 6) per electrode: -2 p (its skin
+    point [mm], 3), |p|^2, normal (x, y); ``K`` (6+,): 1 / shear stiffness, max skin shift,
+    kernel^2, skew kernel^2, peak constant, skew per N.
+    """
+    inv_kt, max_shift, lam2, lamh2, amp, skew = K[0], K[1], K[2], K[3], K[4], K[5]
+    ne = Q.shape[0]
+    for f in range(2):
+        b = LOAD_FIELDS * f
+        n = lv[b]
+        if n <= 0.0:  # out of contact
+            for e in range(ne):
+                u[f, e] = 0.0
+            continue
+        sx = lv[b + 1]
+        sy = lv[b + 2]
+        # the skin (and the patch on it) slides with the shear over the fixed electrodes,
+        # linearly at first and at most max_skin_shift_mm (the skin is tethered)
+        shift = math.sqrt(sx * sx + sy * sy) * inv_kt
+        kk = (max_shift * math.tanh(shift / max_shift) / shift if shift > 1e-12 else 1.0) * inv_kt
+        px = lv[b + 4] * 1e3 + sx * kk
+        py = lv[b + 5] * 1e3 + sy * kk
+        pz = lv[b + 6] * 1e3
+        cc = px * px + py * py + pz * pz
+        ar = lv[b + 7] * 1e3
+        a2 = 0.2 * ar * ar  # variance of a Hertz pressure disc along one axis
+        s2 = lam2 + a2
+        s = -0.5 / s2
+        # peak N / k * lam^2 / s2: the compressed volume grows with N as the patch widens
+        g3 = s * cc + math.log(n * amp / s2)
+        sh = -0.5 / (lamh2 + a2)
+        gx, gy, gz = s * px, s * py, s * pz
+        hx, hy, hz, h3 = sh * px, sh * py, sh * pz, sh * cc
+        wx, wy = skew * sx, skew * sy
+        for e in range(ne):
+            eg = math.exp(gx * Q[e, 0] + gy * Q[e, 1] + gz * Q[e, 2] + g3 + s * Q[e, 3])
+            es = math.exp(hx * Q[e, 0] + hy * Q[e, 1] + hz * Q[e, 2] + h3 + sh * Q[e, 3])
+            u[f, e] = es * (wx * Q[e, 4] + wy * Q[e, 5]) + eg
+
+
+def _electrodes(lv: np.ndarray, contact: bool, t: float, rows: np.ndarray, pos: int,
+                drift: np.ndarray, gk: np.ndarray, Q: np.ndarray, K: np.ndarray, u: np.ndarray,
+                slow: np.ndarray, st: np.ndarray, out: np.ndarray) -> None:
+    """One 100 Hz reading of both BioTacs (``BioTacPair.sample``'s model), into ``out`` (2, 19).
+
+    ``rows[pos]``: the sample's baseline + noise row, ``drift``: the drift now (2, 19); ``gk``: the
+    per-electrode full scale; ``lv``, ``Q``, ``K[:6]`` as :func:`compression` (``lv`` ignored
+    without ``contact``), ``K[6:8]``: creep fraction and time; ``u`` (2, 19) scratch. Creep
+    state: ``slow`` (2, 19) and ``st`` (2,) = (time of the last sample, slow state valid).
+    """
+    ne = Q.shape[0]
+    if not contact:
+        st[1] = 0.0
+        for f in range(2):
+            for e in range(ne):
+                x = rows[pos, f, e] + drift[f, e]
+                out[f, e] = np.int16(min(max(x, 0.0), 4095.0))
+        return
+    _compression_jit(lv, Q, K, u)
+    c = K[6]
+    # standard linear solid: (1 - c) follows the load at once, c relaxes toward it (exact
+    # first-order step between samples); started at the first contact as if held long
+    a = 1.0 - math.exp(-max(t - st[0], 0.0) / K[7]) if (c > 0.0 and st[1] != 0.0) else 0.0
+    for f in range(2):
+        for e in range(ne):
+            v = u[f, e]
+            if c > 0.0:
+                if st[1] == 0.0:
+                    slow[f, e] = v
+                else:
+                    slow[f, e] += a * (v - slow[f, e])
+                v = v * (1.0 - c) + c * slow[f, e]
+            x = rows[pos, f, e] + drift[f, e] - math.tanh(v) * gk[f, e]
+            out[f, e] = np.int16(min(max(x, 0.0), 4095.0))
+    if c > 0.0:
+        st[0] = t
+        st[1] = 1.0
+
+
+# -------------------------------------------------------------------------------- compilation
+
+_A3 = _f8[:, :, ::1]
+_SIGS: dict[str, tuple[Callable, tuple]] = {
+    "torque_block": (_torque_block, (nt.void(_A2, _A2, _A2, _A1, _A1, _A1, _A2, _i8, _f8, _A2, _i8,
+                                             _A2),)),
+    "plate_block": (_plate_block, (nt.void(_A2, _A2, _A2, _A1, _A2, _A2, _i8, _A1, _i8[::1], _A2, _A1,
+                                           _A1),)),
+    "held_wrench_split": (_held_wrench_split, (nt.void(_A2, _A2, _A2, _A2, _A1, _i8[::1], _f8, _f8, _f8, _A1,
+                                                       _A1, _A1),)),
+    "grasp_split": (_grasp_split, (nt.void(_f8, _f8, _f8, _f8, _f8, _f8, _A1, _A1),)),
+    "compression": (_compression, (nt.void(_A1, _A2, _A1, _A2),)),
+    "electrodes": (_electrodes, (nt.void(_A1, nt.boolean, _f8, _A3, _i8, _A2, _A2, _A2, _A1, _A2, _A2, _A1,
+                                         _i2[:, ::1]),)),
+}
+
+_grasp_split_jit = numba.njit(cache=False, error_model="numpy")(_grasp_split)
+"""The split as called from inside :func:`held_wrench_split` (compiled into it)."""
+_compression_jit = numba.njit(cache=False, error_model="numpy")(_compression)
+"""The compression as called from inside :func:`electrodes` (compiled into it)."""
+
+_lock = threading.Lock()
+_ready: dict[str, Any] = {}
+_warmup: dict[str, float] = {}
+_notes: dict[str, str] = {}
+
+
+def _build(name: str) -> tuple[Any, str]:
+    from numba.core import config as nconfig
+
+    from pourfeel.estimators.jit import usable_cache_dir
+
+    py, sigs = _SIGS[name]
+    disp = numba.njit(cache=False, nogil=True, boundscheck=False, error_model="numpy")(py)
+    where = usable_cache_dir()
+    note = "compiled in memory (cache refused)"
+    if where is not None:
+        # numba's cache=True, pinned to the checked folder whatever NUMBA_CACHE_DIR says (as the
+        # training kernel does)
+        saved = (nconfig.CACHE_DIR, getattr(nconfig, "CACHE_LOCATOR_CLASSES", None))
+        nconfig.CACHE_DIR = str(where)
+        if saved[1] is not None:
+            nconfig.CACHE_LOCATOR_CLASSES = ""
+        try:
+            disp.enable_caching()
+        finally:
+            nconfig.CACHE_DIR = saved[0]
+            if saved[1] is not None:
+                nconfig.CACHE_LOCATOR_CLASSES = saved[1]
+        note = f"cached in {where}"
+    for sig in sigs:
+        disp.compile(sig)  # loaded from the cache when it is there, else compiled (and saved)
+    return disp, note
+
+
+def kernel(name: str) -> Any:
+    """The compiled kernel ``name`` (one of :data:`NAMES`), built or loaded on first use."""
+    fn = _ready.get(name)
+    if fn is not None:
+        return fn
+    with _lock:
+        fn = _ready.get(name)
+        if fn is None:
+            t0 = time.perf_counter()
+            fn, _notes[name] = _build(name)
+            _warmup[name] = time.perf_counter() - t0
+            _ready[name] = fn
+    return fn
+
+
+NAMES = tuple(_SIGS)
+"""Every kernel of the simulator."""
+
+
+def warm_up() -> float:
+    """Get every kernel ready now; returns the seconds that took in this process (0 when they were)."""
+    t0 = time.perf_counter()
+    for name in NAMES:
+        kernel(name)
+    return time.perf_counter() - t0
+
+
+def warmup_seconds() -> dict[str, float]:
+    """Seconds each kernel took to get ready (compile or cache load) in this process."""
+    return dict(_warmup)
+
+
+def notes() -> dict[str, str]:
+    """Where each built kernel came from (its cache folder, or compiled in memory)."""
+    return dict(_notes)
+
+
+__all__ = ["LOAD_FIELDS", "NAMES", "kernel", "notes", "warm_up", "warmup_seconds"]
