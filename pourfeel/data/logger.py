@@ -42,6 +42,7 @@ from pourfeel.data.groundtruth import shifted_ground_truth
 from pourfeel.data.windows import Baseline, RollingMean
 from pourfeel.errors import PourfeelError
 from pourfeel.robot.base import N_ELECTRODES, N_FINGERS, N_JOINTS, WRIST_JOINT, SensorSnapshot
+from pourfeel.sim import kernels
 
 WrenchFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``wrench_fn(q [rad] (7,), tau_mean [N m] (7,)) -> EE wrench (Fx, Fy, Fz [N], Tx, Ty, Tz [N m]) (6,)``."""
@@ -163,6 +164,16 @@ _I_TRUE = COLUMN_INDEX[schema.TRUE_POURED]
 _I_STATE, _I_FB, _I_REF, _I_CMD = (COLUMN_INDEX[c] for c in schema.CONTROL)
 _N_COLS = len(schema.ALL_COLUMNS)
 _N_BT = N_FINGERS * N_ELECTRODES
+_ROW_COLS = np.array([_I_T, _S_Q.start, _S_DQ.start, _S_TAU.start, _S_EE.start, _S_BT.start, _I_WPOS, _I_WVEL,
+                      _I_TILT, _I_FZ, _I_LIP, _I_TRUE, _I_STATE, _I_FB, _I_REF, _I_CMD], dtype=np.int64)
+"""Where the row kernel (:func:`pourfeel.sim.kernels.log_row`) writes: the first column of each
+block (t, q, dq, tau, EE wrench, BioTacs), then the single columns."""
+
+
+def _f64(x: np.ndarray) -> np.ndarray:
+    """``x`` as a C-contiguous float64 array (no copy when it is one)."""
+    return x if type(x) is np.ndarray and x.dtype == np.float64 and x.flags.c_contiguous else \
+        np.ascontiguousarray(x, dtype=np.float64)
 
 
 class PourLogger:
@@ -196,6 +207,8 @@ class PourLogger:
         self._fz0 = 0.0
         self._buf = np.full((self.params.initial_rows, _N_COLS), np.nan)
         self._n = 0  # rows written
+        self._scal = np.zeros(8)
+        self._row_kernel = kernels.kernel("log_row")
 
     # --- state -----------------------------------------------------------------------------
 
@@ -335,13 +348,9 @@ class PourLogger:
             if snap.biotac.shape[0]:
                 self._idle_bt.append(snap.biotac)
             return
-        self._tau_win.push(snap.tau)
-        if snap.biotac.shape[0]:
-            self._bt_win.push(snap.biotac)
-
-        tau_mean = self._tau_win.mean()
+        tau_mean = self._tau_win.push_mean(snap.tau)
+        bt_mean = self._bt_win.push_mean(snap.biotac)
         wrench = np.asarray(self._wrench_fn(snap.q, tau_mean), dtype=np.float64)
-        bt_mean = self._bt_win.mean().reshape(_N_BT)
 
         if phase is Phase.BASELINE:
             # Baselines average the values the logger would log (wrench from window-mean torques,
@@ -365,23 +374,17 @@ class PourLogger:
             grown = np.full((2 * self._buf.shape[0], _N_COLS), np.nan)
             grown[: self._n] = self._buf
             self._buf = grown
-        row = self._buf[self._n]
-        row[_I_T] = t
-        row[_S_Q] = snap.q
-        row[_S_DQ] = snap.dq
-        row[_S_TAU] = tau_mean
-        np.subtract(wrench, self._ee0, out=row[_S_EE])
-        np.subtract(bt_mean, self._bt0, out=row[_S_BT])
-        row[_I_WPOS] = snap.q[WRIST_JOINT]
-        row[_I_WVEL] = snap.dq[WRIST_JOINT]
-        row[_I_TILT] = snap.tilt if ex.tilt is None else ex.tilt
-        row[_I_FZ] = self._fz - self._fz0
-        row[_I_LIP] = ex.lip_height_m
-        row[_I_TRUE] = ex.true_poured_n
-        row[_I_STATE] = ex.state
-        row[_I_FB] = ex.feedback_n
-        row[_I_REF] = ex.reference_n
-        row[_I_CMD] = ex.wrist_cmd
+        sc = self._scal
+        sc[0] = snap.tilt if ex.tilt is None else ex.tilt
+        sc[1] = self._fz - self._fz0
+        sc[2] = ex.lip_height_m
+        sc[3] = ex.true_poured_n
+        sc[4] = ex.state
+        sc[5] = ex.feedback_n
+        sc[6] = ex.reference_n
+        sc[7] = ex.wrist_cmd
+        self._row_kernel(self._buf[self._n], _ROW_COLS, t, _f64(snap.q), _f64(snap.dq), tau_mean, wrench, self._ee0,
+                         bt_mean, self._bt0, WRIST_JOINT, sc)
         self._n += 1
         if phase is Phase.POST_TARGET and t >= self._t_end - _EPS_S:
             self._phase = Phase.DONE

@@ -23,34 +23,37 @@ class RollingMean:
         if length < 1:
             raise ValueError(f"window length must be >= 1 sample, got {length}")
         self.length = int(length)
+        self._shape = tuple(shape)
+        self._d = int(np.prod(shape, dtype=np.int64))
         # Fast path: samples arriving in blocks of a size that divides the window (10 torque
-        # samples per tick into 100) keep one sum per block: push costs one block sum.
+        # samples per tick into 100) keep one sum per block: a push costs one block sum, in a
+        # compiled kernel (pourfeel.sim.kernels.window_push) whose state is _st: next block
+        # slot, blocks held, pushes since the exact re-sum.
         self._block = 0
         self._bsums: np.ndarray | None = None
-        self._bpos = 0
-        self._bcount = 0
+        self._st = np.zeros(3, dtype=np.int64)
         self._buf = np.zeros((self.length, *shape))
+        self._buf2 = self._buf.reshape(self.length, self._d)
         self._sum = np.zeros(shape)
+        self._mean = np.zeros(self._d)
         self._pos = 0
         self._count = 0
-        self._since_resum = 0
+        self._kernel = None
 
     def reset(self) -> None:
         """Forget every sample."""
         self._buf[:] = 0.0
-        self._sum[:] = 0.0
+        self._sum = np.zeros(self._shape)
         self._pos = 0
         self._count = 0
-        self._since_resum = 0
         self._block = 0
         self._bsums = None
-        self._bpos = 0
-        self._bcount = 0
+        self._st[:] = 0
 
     @property
     def count(self) -> int:
         """Number of samples in the window (<= length)."""
-        return self._count
+        return int(self._st[1]) * self._block if self._block else self._count
 
     def push(self, block: np.ndarray) -> None:
         """Add samples, shape (n, *shape), oldest first."""
@@ -58,11 +61,11 @@ class RollingMean:
         if n == 0:
             return
         if self._count == 0 and self._block == 0 and self.length % n == 0 and self.length > n:
-            self._block = n
-            self._bsums = np.zeros((self.length // n, *self._sum.shape))
+            self._enter_block_mode(n)
         if self._block:
             if n == self._block:
-                self._push_block(block)
+                self._kernel(self._flat(block), self._bsums, self._buf2, self._sum.reshape(self._d), self._st,
+                             self._mean)
                 return
             self._leave_block_mode()
         # General path (odd block sizes): write into the ring, then sum the window afresh.
@@ -85,38 +88,46 @@ class RollingMean:
         else:  # not wrapped yet: the samples are buf[0:count]
             self._sum = self._buf[: self._count].sum(axis=0)
 
-    def _push_block(self, block: np.ndarray) -> None:
-        bs = self._bsums
-        k = bs.shape[0]
-        new = block.sum(axis=0)
-        if self._bcount == k:
-            self._sum += new - bs[self._bpos]
-        else:
-            self._sum += new
-            self._bcount += 1
-        bs[self._bpos] = new
-        # keep the raw samples too, so that a later odd-sized block can fall back exactly
-        start = self._bpos * self._block
-        self._buf[start : start + self._block] = block
-        self._bpos = (self._bpos + 1) % k
-        self._count = self._bcount * self._block
-        self._pos = (self._bpos * self._block) % self.length
-        # a running sum accumulates rounding error; recompute it exactly now and then
-        self._since_resum += 1
-        if self._since_resum >= 100 * k:
-            self._sum = bs[: self._bcount].sum(axis=0)
-            self._since_resum = 0
+    def push_mean(self, block: np.ndarray) -> np.ndarray:
+        """:meth:`push` then :meth:`mean`, flat (``prod(shape)``,); in block mode the mean is a
+        buffer the next push overwrites (copy it to keep it)."""
+        n = block.shape[0]
+        if n and self._block == n:
+            self._kernel(self._flat(block), self._bsums, self._buf2, self._sum.reshape(self._d), self._st,
+                         self._mean)
+            return self._mean
+        self.push(block)
+        return self.mean().reshape(self._d)
+
+    def _flat(self, block: np.ndarray) -> np.ndarray:
+        """The block as a C-contiguous (n, d) array of float64 or int16 (what the kernel takes)."""
+        if block.dtype != np.float64 and block.dtype != np.int16:
+            block = block.astype(np.float64)
+        b = block.reshape(block.shape[0], self._d)
+        return b if b.flags.c_contiguous else np.ascontiguousarray(b)
+
+    def _enter_block_mode(self, n: int) -> None:
+        from pourfeel.sim import kernels
+
+        self._kernel = kernels.kernel("window_push")
+        self._block = n
+        self._bsums = np.zeros((self.length // n, self._d))
+        self._sum = np.zeros(self._shape)
+        self._st[:] = 0
 
     def _leave_block_mode(self) -> None:
         # Samples already sit in ring order in _buf; continue with the general path.
+        self._count = int(self._st[1]) * self._block
+        self._pos = (int(self._st[0]) * self._block) % self.length
         self._block = 0
         self._bsums = None
 
     def mean(self) -> np.ndarray:
         """Window mean, shape ``shape``; NaN where the window is still empty."""
-        if self._count == 0:
-            return np.full(self._sum.shape, np.nan)
-        return self._sum / self._count
+        count = self.count
+        if count == 0:
+            return np.full(self._shape, np.nan)
+        return self._sum / count
 
 
 class Baseline:

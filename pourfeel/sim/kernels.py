@@ -10,7 +10,8 @@ Python's, not the arithmetic's (``benchmarks/bench_sim.py`` measures both):
   over the two fingertips (plain float arithmetic, the same operations in the same order as
   the Python it replaced: bit for bit);
 * :func:`electrodes`: the 38 BioTac electrodes of one 100 Hz sample (skin compression
-  (:func:`compression`), creep, saturation, counts).
+  (:func:`compression`), creep, saturation, counts);
+* :func:`window_push` and :func:`log_row`: the 100 Hz logger's window means and its row.
 
 The sensor classes keep their state in preallocated arrays and pass them in; the kernels write
 into them. ``exp``/``tanh``/``sin`` come from the C library here and from numpy's own vector
@@ -328,6 +329,73 @@ def _electrodes(lv: np.ndarray, contact: bool, t: float, rows: np.ndarray, pos: 
         st[1] = 1.0
 
 
+# ------------------------------------------------------------------------------ logger windows
+
+
+def _window_push(block: np.ndarray, bsums: np.ndarray, buf: np.ndarray, total: np.ndarray, st: np.ndarray,
+                 mean: np.ndarray) -> None:
+    """One block into a rolling window kept as per-block sums (``RollingMean``'s block mode).
+
+    ``block`` (n, d) with n the window's block size; ``bsums`` (k, d) the sums of the last k
+    blocks, ``buf`` (k n, d) their samples, ``total`` (d,) the running sum; ``st`` (3,): next
+    block slot, blocks held, pushes since the sum was last recomputed exactly. ``mean`` (d,)
+    receives the window mean. The arithmetic is numpy's of the same steps (rows summed in order).
+    """
+    n = block.shape[0]
+    d = block.shape[1]
+    k = bsums.shape[0]
+    p = st[0]
+    full = st[1] == k
+    start = p * n
+    for j in range(d):
+        new = 0.0
+        for i in range(n):
+            x = block[i, j]
+            new += x
+            buf[start + i, j] = x
+        if full:
+            total[j] += new - bsums[p, j]
+        else:
+            total[j] += new
+        bsums[p, j] = new
+    if not full:
+        st[1] += 1
+    st[0] = (p + 1) % k
+    # a running sum accumulates rounding error; recompute it exactly now and then
+    st[2] += 1
+    if st[2] >= 100 * k:
+        for j in range(d):
+            acc = 0.0
+            for b in range(st[1]):
+                acc += bsums[b, j]
+            total[j] = acc
+        st[2] = 0
+    count = st[1] * n
+    for j in range(d):
+        mean[j] = total[j] / count
+
+
+def _log_row(row: np.ndarray, cols: np.ndarray, t: float, q: np.ndarray, dq: np.ndarray, tau: np.ndarray,
+             wrench: np.ndarray, ee0: np.ndarray, bt: np.ndarray, bt0: np.ndarray, wrist: int,
+             scal: np.ndarray) -> None:
+    """One logged row (``PourLogger.tick``): ``cols`` (13,) the first column of t, q, dq, tau,
+    the EE wrench, the BioTacs, then wrist position and velocity, and the columns of the 8
+    values in ``scal`` (tilt, Fz, lip height, true poured, state, feedback, reference, command)."""
+    row[cols[0]] = t
+    for j in range(q.shape[0]):
+        row[cols[1] + j] = q[j]
+        row[cols[2] + j] = dq[j]
+        row[cols[3] + j] = tau[j]
+    for j in range(6):
+        row[cols[4] + j] = wrench[j] - ee0[j]
+    for j in range(bt.shape[0]):
+        row[cols[5] + j] = bt[j] - bt0[j]
+    row[cols[6]] = q[wrist]
+    row[cols[7]] = dq[wrist]
+    for j in range(8):
+        row[cols[8 + j]] = scal[j]
+
+
 # -------------------------------------------------------------------------------- compilation
 
 _A3 = _f8[:, :, ::1]
@@ -339,6 +407,9 @@ _SIGS: dict[str, tuple[Callable, tuple]] = {
     "held_wrench_split": (_held_wrench_split, (nt.void(_A2, _A2, _A2, _A2, _A1, _i8[::1], _f8, _f8, _f8, _A1,
                                                        _A1, _A1),)),
     "grasp_split": (_grasp_split, (nt.void(_f8, _f8, _f8, _f8, _f8, _f8, _A1, _A1),)),
+    "window_push": (_window_push, (nt.void(_A2, _A2, _A2, _A1, _i8[::1], _A1),
+                                   nt.void(_i2[:, ::1], _A2, _A2, _A1, _i8[::1], _A1))),
+    "log_row": (_log_row, (nt.void(_A1, _i8[::1], _f8, _A1, _A1, _A1, _A1, _A1, _A1, _A1, _i8, _A1),)),
     "compression": (_compression, (nt.void(_A1, _A2, _A1, _A2),)),
     "electrodes": (_electrodes, (nt.void(_A1, nt.boolean, _f8, _A3, _i8, _A2, _A2, _A2, _A1, _A2, _A2, _A1,
                                          _i2[:, ::1]),)),
