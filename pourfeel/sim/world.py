@@ -27,6 +27,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
@@ -257,7 +258,12 @@ class SimCell:
         self.dt = cfg.robot.control_period_s
         self.nsub = int(round(self.dt / cell.arm.timestep))
         m.opt.timestep = self.dt / self.nsub
-        self.data = mujoco.MjData(m)
+        self.data = d = mujoco.MjData(m)
+        # views of the model's and the data's arrays, made once (each attribute access of a
+        # MuJoCo struct builds a new numpy view: ~0.3 us, a dozen times per tick); the arrays
+        # themselves never move
+        self._v = _Views(d.ctrl, d.sensordata, d.qpos, d.qvel, d.site_xmat, d.site_xpos, d.xipos, d.xfrc_applied,
+                         m.body_mass, m.body_ipos, m.body_inertia)
 
         # model handles
         self._liquid_body = m.body("liquid").id
@@ -276,6 +282,7 @@ class SimCell:
 
         # the liquid and what it pours into
         self.container = _container(cfg.source_container)
+        self._inner_radius = self.container.params.inner_radius_m
         if not 0.0 <= source_ml <= m3_to_ml(self.container.total_volume):
             raise ConfigError(f"source_ml = {source_ml} is out of range; the source holds 0 .. "
                               f"{m3_to_ml(self.container.total_volume):.0f} ml")
@@ -295,6 +302,7 @@ class SimCell:
         # poses
         self.waypoints = waypoints(cell, self.location_xy, self.grasp_nominal, self._arm_key)
         self.q_upright = self.waypoints["pour"].copy()
+        self._q7_upright = float(self.q_upright[WRIST_JOINT])
         self.t = 0.0
         self.tick_count = 0
         self._omega_cmd = 0.0
@@ -396,29 +404,30 @@ class SimCell:
         dw = amax * dt
         w = min(max(w, self._omega - dw), self._omega + dw)
         self._omega = w
-        d = self.data
+        v = self._v
         # The wrist's position target moves every physics step (as the arm's 1 kHz joint loop
         # interpolates a velocity command); a target that jumped once per tick would make the
         # servo torque a sawtooth that the torque samples alias. The velocity feed-forward
         # cancels the servo damping's steady lag.
         # The velocity itself ramps across the tick, so the acceleration limit holds inside it.
-        m, sub, tadr, n = self.model, self._tau_sub, self._tau_idx, self.nsub
+        m, d, sub, tadr, n = self.model, self.data, self._tau_sub, self._tau_idx, self.nsub
         w0 = self._omega_prev_tick
         self._omega_prev_tick = w
         h = dt / n
         sub[0] = sub[-1]
-        ctrl, sens, q7, kvkp, dw = d.ctrl, d.sensordata, self._q7_target, self._kv_over_kp, (w - w0) / n
+        ctrl, sens, q7, kvkp, dw = v.ctrl, v.sensordata, self._q7_target, self._kv_over_kp, (w - w0) / n
+        mj_step = mujoco.mj_step
         for k in range(1, n + 1):
             wk = w0 + dw * k
             q7 += wk * h
             ctrl[WRIST_JOINT] = q7 + kvkp * wk
-            mujoco.mj_step(m, d)
+            mj_step(m, d)
             sub[k] = sens[tadr]
         self._q7_target = q7
         self.t += dt
         self.tick_count += 1
         # liquid: tilt from the container axis, lip from the true kinematics
-        xm = d.site_xmat[self._cup_site].tolist()
+        xm = v.site_xmat[self._cup_site].tolist()
         zc = (xm[2], xm[5], xm[8])
         cos_t = max(-1.0, min(1.0, zc[2]))
         theta = math.acos(cos_t)
@@ -427,8 +436,8 @@ class SimCell:
         px, py = xm[4], -xm[1]
         nx = math.hypot(px, py) or 1.0
         pour_dir = (px / nx, py / nx, 0.0)
-        dq7 = float(d.qvel[self._v7])
-        lip = d.site_xpos[self._lip_site]
+        dq7 = float(v.qvel[self._v7])
+        lip = v.site_xpos[self._lip_site]
         step = self.liquid.step(dt, theta, self._tilt_sign * dq7, lip, pour_dir, self.receiver)
         self._set_liquid_load(step)
         self._last_liquid = step
@@ -439,33 +448,33 @@ class SimCell:
             self.onset_tilt_true = theta
 
     def _set_liquid_load(self, step) -> None:
-        m = self.model
+        v = self._v
         b = self._liquid_body
         mass = max(step.source_mass_kg, 1e-6)
-        m.body_mass[b] = mass
-        m.body_ipos[b] = step.source_com_c
+        v.body_mass[b] = mass
+        v.body_ipos[b] = step.source_com_c
         # Rotational inertia of the water matters little for the joint torques (the wrist turns
         # slowly); a thin-disc estimate keeps it positive and cheap.
-        r = self.container.params.inner_radius_m
+        r = self._inner_radius
         i = 0.25 * mass * r * r
-        m.body_inertia[b] = (i, i, 2 * i)
+        v.body_inertia[b] = (i, i, 2 * i)
         # Forces the rigid-body water does not carry (slosh reaction, jet): applied at the cup.
-        R = self.data.site_xmat[self._cup_site].reshape(3, 3)
-        self.data.xfrc_applied[self._cup_body, :3] = R @ step.source_force_c
+        R = v.site_xmat[self._cup_site].reshape(3, 3)
+        v.xfrc_applied[self._cup_body, :3] = R @ step.source_force_c
 
     def _sense(self, discard: bool = False) -> SensorSnapshot | None:
-        d = self.data
+        v = self._v
         t0 = self.t - self.dt
         # 1 kHz true torques, linearly interpolated between the physics steps' values (2 ms
         # apart by default); each 1 ms sample then gets its own sensor error and noise.
         tau_t = t0 + self._ms
-        q = d.qpos[self._qadr]
-        dq = d.qvel[self._vadr]
+        q = v.qpos[self._qadr]
+        dq = v.qvel[self._vadr]
         tau = self.torque_sensors.measure_interpolated(tau_t, self._interp_w, self._tau_sub, q, dq)
         step = self._last_liquid
         load = step.receiver_load_n
         n = load.shape[0]
-        ft_in_t = t0 + (self._ms if n == self._ms.shape[0] else np.arange(1, n + 1) * step.load_dt_s)
+        ft_in_t = tau_t if n == self._ms.shape[0] else t0 + np.arange(1, n + 1) * step.load_dt_s
         lxy = step.landing_xy_w
         if math.isnan(lxy[0]):
             off = (0.0, 0.0)
@@ -479,7 +488,7 @@ class SimCell:
             bt, bt_t = _NO_BIOTAC, _NO_T
         if discard:
             return None
-        tilt = self._tilt_sign * (q[WRIST_JOINT] - self.q_upright[WRIST_JOINT])
+        tilt = self._tilt_sign * (float(q[WRIST_JOINT]) - self._q7_upright)
         snap = SensorSnapshot(t=self.t, q=q, dq=dq, tau=tau, tau_t=tau_t, ft=ft, ft_t=ft_t,
                               biotac=bt, biotac_t=bt_t, tilt=tilt)
         self._last_snapshot = snap
@@ -489,8 +498,8 @@ class SimCell:
         """Wrench the gripper applies to cup + water, in the grasp frame (quasi-static + slosh),
         split over the fingertips: the loads vector of :func:`pourfeel.sim.kernels.grasp_split`
         (``biotac.loads_from_vector`` makes it a :class:`~pourfeel.sim.biotac.FingertipLoads`)."""
-        d = self.data
-        self._held_split(d.site_xmat, d.site_xpos, d.xipos, d.xfrc_applied, self.model.body_mass, self._held_ids,
+        v = self._v
+        self._held_split(v.site_xmat, v.site_xpos, v.xipos, v.xfrc_applied, v.body_mass, self._held_ids,
                          self._cup_mass, self.dt, GRAVITY, self._com_hist, self.fingertips.constants, self._loads)
         return self._loads
 
@@ -541,6 +550,22 @@ class SimCell:
     def tilt(self) -> float:
         """Wrist tilt from upright [rad] (commanded frame)."""
         return self._tilt_sign * (self.data.qpos[self._qadr[WRIST_JOINT]] - self.q_upright[WRIST_JOINT])
+
+
+class _Views(NamedTuple):
+    """The MuJoCo arrays a tick reads and writes (views made once)."""
+
+    ctrl: np.ndarray
+    sensordata: np.ndarray
+    qpos: np.ndarray
+    qvel: np.ndarray
+    site_xmat: np.ndarray
+    site_xpos: np.ndarray
+    xipos: np.ndarray
+    xfrc_applied: np.ndarray
+    body_mass: np.ndarray
+    body_ipos: np.ndarray
+    body_inertia: np.ndarray
 
 
 _NO_BIOTAC = np.zeros((0, N_FINGERS, N_ELECTRODES))
