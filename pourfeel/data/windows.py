@@ -17,117 +17,87 @@ class RollingMean:
     Args:
         length: window length in samples (e.g. 100 for 100 ms at 1 kHz).
         shape: shape of one sample (e.g. (7,) for joint torques, (2, 19) for BioTacs).
+
+    Both paths below are compiled kernels (:func:`pourfeel.sim.kernels.window_push`,
+    :func:`~pourfeel.sim.kernels.ring_push`) doing numpy's arithmetic of the same steps.
     """
 
     def __init__(self, length: int, shape: tuple[int, ...]):
         if length < 1:
             raise ValueError(f"window length must be >= 1 sample, got {length}")
+        from pourfeel.sim import kernels
+
         self.length = int(length)
         self._shape = tuple(shape)
         self._d = int(np.prod(shape, dtype=np.int64))
         # Fast path: samples arriving in blocks of a size that divides the window (10 torque
-        # samples per tick into 100) keep one sum per block: a push costs one block sum, in a
-        # compiled kernel (pourfeel.sim.kernels.window_push) whose state is _st: next block
-        # slot, blocks held, pushes since the exact re-sum.
+        # samples per tick into 100) keep one sum per block: a push costs one block sum.
+        # State (_st): next block slot, blocks held, pushes since the exact re-sum (block mode);
+        # next ring position, samples held (the general path).
         self._block = 0
         self._bsums: np.ndarray | None = None
-        self._st = np.zeros(3, dtype=np.int64)
+        self._st = np.zeros(5, dtype=np.int64)
         self._buf = np.zeros((self.length, *shape))
         self._buf2 = self._buf.reshape(self.length, self._d)
-        self._sum = np.zeros(shape)
+        self._sum = np.zeros(self._d)
         self._mean = np.zeros(self._d)
-        self._pos = 0
-        self._count = 0
-        self._kernel = None
+        self._block_kernel = kernels.kernel("window_push")
+        self._ring_kernel = kernels.kernel("ring_push")
 
     def reset(self) -> None:
         """Forget every sample."""
         self._buf[:] = 0.0
-        self._sum = np.zeros(self._shape)
-        self._pos = 0
-        self._count = 0
+        self._sum[:] = 0.0
+        self._st[:] = 0
         self._block = 0
         self._bsums = None
-        self._st[:] = 0
 
     @property
     def count(self) -> int:
         """Number of samples in the window (<= length)."""
-        return int(self._st[1]) * self._block if self._block else self._count
+        return int(self._st[1]) * self._block if self._block else int(self._st[4])
 
     def push(self, block: np.ndarray) -> None:
         """Add samples, shape (n, *shape), oldest first."""
-        n = block.shape[0]
-        if n == 0:
-            return
-        if self._count == 0 and self._block == 0 and self.length % n == 0 and self.length > n:
-            self._enter_block_mode(n)
-        if self._block:
-            if n == self._block:
-                self._kernel(self._flat(block), self._bsums, self._buf2, self._sum.reshape(self._d), self._st,
-                             self._mean)
-                return
-            self._leave_block_mode()
-        # General path (odd block sizes): write into the ring, then sum the window afresh.
-        if n >= self.length:
-            self._buf[:] = block[-self.length :]
-            self._pos = 0
-            self._count = self.length
-        else:
-            end = self._pos + n
-            if end <= self.length:
-                self._buf[self._pos : end] = block
-            else:
-                k = self.length - self._pos
-                self._buf[self._pos :] = block[:k]
-                self._buf[: n - k] = block[k:]
-            self._pos = end % self.length
-            self._count = min(self.length, self._count + n)
-        if self._count == self.length:
-            self._sum = self._buf.sum(axis=0)
-        else:  # not wrapped yet: the samples are buf[0:count]
-            self._sum = self._buf[: self._count].sum(axis=0)
+        self.push_mean(block)
 
     def push_mean(self, block: np.ndarray) -> np.ndarray:
-        """:meth:`push` then :meth:`mean`, flat (``prod(shape)``,); in block mode the mean is a
-        buffer the next push overwrites (copy it to keep it)."""
+        """:meth:`push`, then the window mean, flat (``prod(shape)``,): a buffer that the next
+        push overwrites (copy it to keep it); NaN while the window is empty."""
         n = block.shape[0]
-        if n and self._block == n:
-            self._kernel(self._flat(block), self._bsums, self._buf2, self._sum.reshape(self._d), self._st,
-                         self._mean)
+        if n == 0:
+            return self._mean if self.count else np.full(self._d, np.nan)
+        if self._block == n:
+            self._block_kernel(self._flat(block), self._bsums, self._buf2, self._sum, self._st, self._mean)
             return self._mean
-        self.push(block)
-        return self.mean().reshape(self._d)
+        if self._block:  # an odd-sized block: the samples already sit in ring order in _buf
+            self._st[3] = (int(self._st[0]) * self._block) % self.length
+            self._st[4] = int(self._st[1]) * self._block
+            self._block = 0
+            self._bsums = None
+        elif self._st[4] == 0 and self.length % n == 0 and self.length > n:
+            self._block = n
+            self._bsums = np.zeros((self.length // n, self._d))
+            self._sum[:] = 0.0
+            self._st[:3] = 0
+            self._block_kernel(self._flat(block), self._bsums, self._buf2, self._sum, self._st, self._mean)
+            return self._mean
+        self._ring_kernel(self._flat(block), self._buf2, self._sum, self._st, self._mean)
+        return self._mean
 
     def _flat(self, block: np.ndarray) -> np.ndarray:
-        """The block as a C-contiguous (n, d) array of float64 or int16 (what the kernel takes)."""
+        """The block as a C-contiguous (n, d) array of float64 or int16 (what the kernels take)."""
         if block.dtype != np.float64 and block.dtype != np.int16:
             block = block.astype(np.float64)
         b = block.reshape(block.shape[0], self._d)
         return b if b.flags.c_contiguous else np.ascontiguousarray(b)
-
-    def _enter_block_mode(self, n: int) -> None:
-        from pourfeel.sim import kernels
-
-        self._kernel = kernels.kernel("window_push")
-        self._block = n
-        self._bsums = np.zeros((self.length // n, self._d))
-        self._sum = np.zeros(self._shape)
-        self._st[:] = 0
-
-    def _leave_block_mode(self) -> None:
-        # Samples already sit in ring order in _buf; continue with the general path.
-        self._count = int(self._st[1]) * self._block
-        self._pos = (int(self._st[0]) * self._block) % self.length
-        self._block = 0
-        self._bsums = None
 
     def mean(self) -> np.ndarray:
         """Window mean, shape ``shape``; NaN where the window is still empty."""
         count = self.count
         if count == 0:
             return np.full(self._shape, np.nan)
-        return self._sum / count
+        return (self._sum / count).reshape(self._shape)
 
 
 class Baseline:

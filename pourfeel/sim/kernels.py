@@ -11,7 +11,8 @@ Python's, not the arithmetic's (``benchmarks/bench_sim.py`` measures both):
   the Python it replaced: bit for bit);
 * :func:`electrodes`: the 38 BioTac electrodes of one 100 Hz sample (skin compression
   (:func:`compression`), creep, saturation, counts);
-* :func:`window_push` and :func:`log_row`: the 100 Hz logger's window means and its row.
+* :func:`window_push`, :func:`ring_push` and :func:`log_row`: the 100 Hz logger's window means
+  and its row.
 
 The sensor classes keep their state in preallocated arrays and pass them in; the kernels write
 into them. ``exp``/``tanh``/``sin`` come from the C library here and from numpy's own vector
@@ -375,6 +376,44 @@ def _window_push(block: np.ndarray, bsums: np.ndarray, buf: np.ndarray, total: n
         mean[j] = total[j] / count
 
 
+def _ring_push(block: np.ndarray, buf: np.ndarray, total: np.ndarray, st: np.ndarray, mean: np.ndarray) -> None:
+    """Samples into a rolling window kept as a ring (``RollingMean``'s general path), then its
+    sum afresh and its mean.
+
+    ``block`` (n, d); ``buf`` (L, d) the ring; ``st[3]``, ``st[4]``: the next write position
+    and the samples held. The sum runs over the ring's rows in order, as numpy's axis-0 sum.
+    """
+    n = block.shape[0]
+    L = buf.shape[0]
+    d = buf.shape[1]
+    if n >= L:
+        for i in range(L):
+            for j in range(d):
+                buf[i, j] = block[n - L + i, j]
+        pos = 0
+        count = L
+    else:
+        pos = st[3]
+        for i in range(n):
+            r = pos + i
+            if r >= L:
+                r -= L
+            for j in range(d):
+                buf[r, j] = block[i, j]
+        pos = (pos + n) % L
+        count = st[4] + n
+        if count > L:
+            count = L
+    st[3] = pos
+    st[4] = count
+    for j in range(d):
+        acc = buf[0, j]
+        for r in range(1, count):
+            acc += buf[r, j]
+        total[j] = acc
+        mean[j] = acc / count
+
+
 def _log_row(row: np.ndarray, cols: np.ndarray, t: float, q: np.ndarray, dq: np.ndarray, tau: np.ndarray,
              wrench: np.ndarray, ee0: np.ndarray, bt: np.ndarray, bt0: np.ndarray, wrist: int,
              scal: np.ndarray) -> None:
@@ -409,6 +448,7 @@ _SIGS: dict[str, tuple[Callable, tuple]] = {
     "grasp_split": (_grasp_split, (nt.void(_f8, _f8, _f8, _f8, _f8, _f8, _A1, _A1),)),
     "window_push": (_window_push, (nt.void(_A2, _A2, _A2, _A1, _i8[::1], _A1),
                                    nt.void(_i2[:, ::1], _A2, _A2, _A1, _i8[::1], _A1))),
+    "ring_push": (_ring_push, (nt.void(_A2, _A2, _A1, _i8[::1], _A1), nt.void(_i2[:, ::1], _A2, _A1, _i8[::1], _A1))),
     "log_row": (_log_row, (nt.void(_A1, _i8[::1], _f8, _A1, _A1, _A1, _A1, _A1, _A1, _A1, _i8, _A1),)),
     "compression": (_compression, (nt.void(_A1, _A2, _A1, _A2),)),
     "electrodes": (_electrodes, (nt.void(_A1, nt.boolean, _f8, _A3, _i8, _A2, _A2, _A2, _A1, _A2, _A2, _A1,
