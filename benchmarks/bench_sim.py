@@ -20,8 +20,16 @@ Pinned to one core (``--cpu``, default 0) with single-threaded BLAS. Other work 
 shows up as noise: the best of ``--repeat`` runs is the figure to quote, the median says how
 noisy it was.
 
-    python benchmarks/bench_sim.py            # table
-    python benchmarks/bench_sim.py --json     # for scripts
+Old and new side by side: ``--compare REV`` exports git revision REV of this repository (e.g.
+``main``) to a temporary folder and, for each of ``--repeat`` rounds, runs one plain timing of
+every workload there and here, alternately, each in a fresh process pinned to the same core, so
+both see the same machine load; the table gives the best round of each. ``--warmup`` reports
+what the compiled kernels cost a fresh process: with an empty cache (compilation) and with the
+cache filled (loading), each in a process of its own with its own cache folder.
+
+    python benchmarks/bench_sim.py                    # table
+    python benchmarks/bench_sim.py --json             # for scripts
+    python benchmarks/bench_sim.py --compare main --warmup --repeat 5
 """
 
 from __future__ import annotations
@@ -33,8 +41,11 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import shutil  # noqa: E402
 import statistics  # noqa: E402
+import subprocess  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 from collections import defaultdict  # noqa: E402
 from collections.abc import Callable  # noqa: E402
@@ -95,6 +106,7 @@ class _Registry:
 # (mj_step) are replaced on the mujoco module, methods on their class.
 COMPONENTS: list[tuple[str, object, str]] = [
     ("mj_step (5 x 2 ms)", mujoco, "mj_step"),
+    ("physics steps (5 x mj_step, compiled)", SimCell, "_step_physics"),
     ("liquid.step", Liquid, "step"),
     ("liquid load -> model", SimCell, "_set_liquid_load"),
     ("torque sensors (1 kHz x 10)", JointTorqueSensors, "measure_interpolated"),
@@ -230,6 +242,95 @@ def breakdown(name: str) -> dict:
     return {"ticks": n, "instrumented_us_per_tick": total / n * 1e6, "components": rows}
 
 
+# -- old and new side by side; warm-up ---------------------------------------------------------
+
+ROOT = Path(__file__).resolve().parents[1]
+
+_CHILD = """
+import json, os, sys
+sys.path.insert(0, {root!r}); sys.path.insert(0, os.path.join({root!r}, "benchmarks"))
+if {cpu} >= 0 and hasattr(os, "sched_setaffinity"):
+    os.sched_setaffinity(0, {{{cpu}}})
+import bench_sim
+print(json.dumps({{n: bench_sim.measure(n, 1) for n in {names!r}}}))
+"""
+
+
+def _child_env(root: Path, extra: dict | None = None) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(root))
+    env.update(extra or {})
+    return env
+
+
+def _timed_child(root: Path, names: list[str], cpu: int) -> dict:
+    """One plain timing of each workload by the checkout at ``root``, in a fresh process."""
+    code = _CHILD.format(root=str(root), cpu=cpu, names=names)
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, env=_child_env(root), check=True,
+                         capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def export_revision(rev: str, dest: Path) -> Path:
+    """``git archive`` of revision ``rev`` of this repository, unpacked into ``dest``."""
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev], check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(dest)], input=archive, check=True)
+    return dest
+
+
+def compare(rev: str, names: list[str], rounds: int, cpu: int) -> dict:
+    """Best of ``rounds`` alternating plain timings of revision ``rev`` (old) and this tree (new)."""
+    tmp = Path(tempfile.mkdtemp(prefix="bench_sim_old_"))
+    try:
+        old_root = export_revision(rev, tmp)
+        runs: dict[str, dict[str, list[dict]]] = {"old": defaultdict(list), "new": defaultdict(list)}
+        for _ in range(rounds):
+            for side, root in (("old", old_root), ("new", ROOT)):
+                for n, r in _timed_child(root, names, cpu).items():
+                    runs[side][n].append(r)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    out: dict = {"revision": rev, "rounds": rounds, "workloads": {}}
+    for n in names:
+        row = {}
+        for side in ("old", "new"):
+            rs = runs[side][n]
+            walls = [r["wall_s_best"] for r in rs]
+            ticks = rs[0]["ticks"]
+            row[side] = {"ticks": ticks, "rtf_best": ticks * 0.01 / min(walls),
+                         "rtf_median": ticks * 0.01 / statistics.median(walls),
+                         "us_per_tick_best": min(walls) / ticks * 1e6}
+        row["speedup"] = row["new"]["rtf_best"] / row["old"]["rtf_best"]
+        out["workloads"][n] = row
+    return out
+
+
+_WARM = """
+import json, time
+t0 = time.perf_counter()
+from pourfeel.sim import kernels
+t1 = time.perf_counter()
+kernels.warm_up()
+t2 = time.perf_counter()
+print(json.dumps({"import_s": t1 - t0, "kernels_s": t2 - t1, "per_kernel_s": kernels.warmup_seconds(),
+                  "notes": kernels.notes()}))
+"""
+
+
+def warmup() -> dict:
+    """Kernel warm-up of a fresh process: empty cache (compile and save), then warm cache (load)."""
+    tmp = Path(tempfile.mkdtemp(prefix="bench_sim_cache_"))
+    try:
+        env = _child_env(ROOT, {"POURFEEL_CACHE_DIR": str(tmp / "cache")})
+        res = {}
+        for label in ("empty_cache", "warm_cache"):
+            out = subprocess.run([sys.executable, "-c", _WARM], cwd=ROOT, env=env, check=True, capture_output=True,
+                                 text=True).stdout
+            res[label] = json.loads(out.strip().splitlines()[-1])
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return res
+
+
 # -- main -----------------------------------------------------------------------------------------
 
 
@@ -239,7 +340,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=3, help="plain runs per workload (best and median)")
     ap.add_argument("--cpu", type=int, default=0, help="core to pin to (-1: do not pin)")
     ap.add_argument("--only", choices=sorted(WORKLOADS), action="append", help="run only these workloads")
+    ap.add_argument("--compare", metavar="REV", help="also time git revision REV (e.g. main) side by side")
+    ap.add_argument("--warmup", action="store_true", help="report the kernels' warm-up (empty and warm cache)")
+    ap.add_argument("--no-breakdown", action="store_true", help="skip the per-component breakdown")
     args = ap.parse_args(argv)
+    if args.repeat < 1:
+        ap.error(f"--repeat must be >= 1, got {args.repeat}")
     if args.cpu >= 0 and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {args.cpu})
     names = args.only or list(WORKLOADS)
@@ -248,8 +354,12 @@ def main(argv: list[str] | None = None) -> int:
         "machine": {"cpu_count": os.cpu_count(), "pinned_cpu": args.cpu, "loadavg_before": load0,
                     "python": sys.version.split()[0], "mujoco": mujoco.__version__},
         "speed": {n: measure(n, args.repeat) for n in names},
-        "breakdown": {n: breakdown(n) for n in names},
+        "breakdown": {} if args.no_breakdown else {n: breakdown(n) for n in names},
     }
+    if args.compare:
+        out["compare"] = compare(args.compare, names, args.repeat, args.cpu)
+    if args.warmup:
+        out["warmup"] = warmup()
     out["machine"]["loadavg_after"] = os.getloadavg() if hasattr(os, "getloadavg") else None
     if args.json:
         print(json.dumps(out, indent=2))
@@ -263,6 +373,19 @@ def main(argv: list[str] | None = None) -> int:
     for n, r in out["speed"].items():
         print(f"{n:<16} {r['ticks']:>6} {r['sim_s']:>7.1f} {r['wall_s_best']:>7.3f} {r['rtf_best']:>8.0f}x "
               f"{r['rtf_median']:>7.0f}x {r['us_per_tick_best']:>8.1f}")
+    if "compare" in out:
+        c = out["compare"]
+        print()
+        print(f"old ({c['revision']}) and new, alternating fresh processes, best of {c['rounds']} rounds")
+        print(f"{'workload':<16} {'old RTF':>8} {'new RTF':>8} {'old us/tick':>12} {'new us/tick':>12} {'speedup':>8}")
+        for n, r in c["workloads"].items():
+            print(f"{n:<16} {r['old']['rtf_best']:>7.0f}x {r['new']['rtf_best']:>7.0f}x "
+                  f"{r['old']['us_per_tick_best']:>12.1f} {r['new']['us_per_tick_best']:>12.1f} {r['speedup']:>7.2f}x")
+    if "warmup" in out:
+        print()
+        for label, w in out["warmup"].items():
+            print(f"kernel warm-up, {label.replace('_', ' ')}: import {w['import_s']:.2f} s, "
+                  f"kernels {w['kernels_s']:.2f} s")
     for n, b in out["breakdown"].items():
         print()
         print(f"breakdown: {n} ({b['ticks']} ticks, instrumented {b['instrumented_us_per_tick']:.1f} us/tick)")

@@ -3,6 +3,8 @@
 Each kernel replaces a run of small numpy calls on 7-, 19- or 38-vectors whose cost was
 Python's, not the arithmetic's (``benchmarks/bench_sim.py`` measures both):
 
+* :func:`substeps`: a control tick's physics steps (the wrist target's ramp, MuJoCo's C
+  ``mj_step`` called directly, the torque sensors' values after each step);
 * :func:`torque_block`: the seven joint torque sensors' 10 ms block (interpolation of the
   physics steps' torques to 1 kHz, gain, ripple, friction, drift, noise);
 * :func:`plate_block`: the F/T plate's internal low-pass over one block and its 200 Hz output;
@@ -59,6 +61,68 @@ def _fma(typingctx: Any, a: Any, b: Any, c: Any) -> Any:
         return builder.call(fn, args)
 
     return sig, codegen
+
+
+@intrinsic
+def _call_mj(typingctx: Any, fn: Any, model: Any, data: Any) -> Any:
+    """Call the C function at address ``fn`` as ``void fn(void *model, void *data)``."""
+    if not all(isinstance(x, nt.Integer) for x in (fn, model, data)):
+        return None
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        vp = ir.IntType(8).as_pointer()
+        f = builder.inttoptr(args[0], ir.FunctionType(ir.VoidType(), [vp, vp]).as_pointer())
+        builder.call(f, [builder.inttoptr(args[1], vp), builder.inttoptr(args[2], vp)])
+        return context.get_dummy_value()
+
+    return nt.void(fn, model, data), codegen
+
+
+# ------------------------------------------------------------------------------ MuJoCo sub-steps
+
+
+def _substeps(mj_step: int, model: int, data: int, ctrl: np.ndarray, sens: np.ndarray, tau_adr: np.ndarray,
+              sub: np.ndarray, wrist: int, w0: float, dw: float, h: float, q7: float, kvkp: float) -> float:
+    """The physics steps of one control tick (``SimCell._physics_tick``): the wrist's position
+    target ramps with the velocity ``w0 + dw k`` and leads by the servo damping's lag; after
+    each step the seven joint torque sensors go to row ``k`` of ``sub``. ``mj_step``: the
+    address of MuJoCo's C ``mj_step``; ``model``, ``data``: the structs' addresses. Returns the
+    wrist target after the tick.
+    """
+    n = sub.shape[0] - 1
+    for k in range(1, n + 1):
+        wk = w0 + dw * k
+        q7 += wk * h
+        ctrl[wrist] = q7 + kvkp * wk
+        _call_mj(mj_step, model, data)
+        for j in range(tau_adr.shape[0]):
+            sub[k, j] = sens[tau_adr[j]]
+    return q7
+
+
+_MJ_STEP: list[int | None] = []
+
+
+def mj_step_address() -> int | None:
+    """Address of the C ``mj_step`` of the MuJoCo library the ``mujoco`` package loaded, or None
+    where it cannot be found (the world then steps through the Python binding)."""
+    if not _MJ_STEP:
+        import ctypes
+        import glob
+        import os
+
+        import mujoco
+
+        addr = None
+        here = os.path.dirname(mujoco.__file__)
+        for path in sorted(glob.glob(os.path.join(here, "libmujoco.so*")) + glob.glob(os.path.join(here, "libmujoco*.dylib"))):
+            try:
+                addr = ctypes.cast(ctypes.CDLL(path).mj_step, ctypes.c_void_p).value
+                break
+            except (OSError, AttributeError):
+                continue
+        _MJ_STEP.append(addr)
+    return _MJ_STEP[0]
 
 
 # ------------------------------------------------------------------------ joint torque sensors
@@ -439,6 +503,7 @@ def _log_row(row: np.ndarray, cols: np.ndarray, t: float, q: np.ndarray, dq: np.
 
 _A3 = _f8[:, :, ::1]
 _SIGS: dict[str, tuple[Callable, tuple]] = {
+    "substeps": (_substeps, (_f8(_i8, _i8, _i8, _A1, _A1, _i8[::1], _A2, _i8, _f8, _f8, _f8, _f8, _f8),)),
     "torque_block": (_torque_block, (nt.void(_A2, _A2, _A2, _A1, _A1, _A1, _A2, _i8, _f8, _A2, _i8,
                                              _A2),)),
     "plate_block": (_plate_block, (nt.void(_A2, _A2, _A2, _A1, _A2, _A2, _i8, _A1, _i8[::1], _A2, _A1,

@@ -262,6 +262,9 @@ class SimCell:
         # views of the model's and the data's arrays, made once (each attribute access of a
         # MuJoCo struct builds a new numpy view: ~0.3 us, a dozen times per tick); the arrays
         # themselves never move
+        self._mj_step = kernels.mj_step_address()
+        self._substep_kernel = kernels.kernel("substeps") if self._mj_step is not None else None
+        self._m_addr, self._d_addr = int(m._address), int(d._address)
         self._v = _Views(d.ctrl, d.sensordata, d.qpos, d.qvel, d.site_xmat, d.site_xpos, d.xipos, d.xfrc_applied,
                          m.body_mass, m.body_ipos, m.body_inertia)
 
@@ -271,7 +274,7 @@ class SimCell:
         self._lip_site = m.site("lip").id
         self._grasp_site = m.site("grasp").id
         self._cup_body = m.body("cup").id
-        self._tau_adr = np.array([m.sensor(f"tau_{i}").adr[0] for i in range(1, 8)])
+        self._tau_adr = np.array([m.sensor(f"tau_{i}").adr[0] for i in range(1, 8)], dtype=np.int64)
         a0 = int(self._tau_adr[0])
         # a slice (a view) when the seven sensors are stored side by side, as the MJCF writes them
         self._tau_idx = slice(a0, a0 + N_JOINTS) if np.array_equal(self._tau_adr, np.arange(a0, a0 + N_JOINTS)) \
@@ -410,19 +413,12 @@ class SimCell:
         # servo torque a sawtooth that the torque samples alias. The velocity feed-forward
         # cancels the servo damping's steady lag.
         # The velocity itself ramps across the tick, so the acceleration limit holds inside it.
-        m, d, sub, tadr, n = self.model, self.data, self._tau_sub, self._tau_idx, self.nsub
+        n = self.nsub
         w0 = self._omega_prev_tick
         self._omega_prev_tick = w
-        h = dt / n
+        sub = self._tau_sub
         sub[0] = sub[-1]
-        ctrl, sens, q7, kvkp, dw = v.ctrl, v.sensordata, self._q7_target, self._kv_over_kp, (w - w0) / n
-        mj_step = mujoco.mj_step
-        for k in range(1, n + 1):
-            wk = w0 + dw * k
-            q7 += wk * h
-            ctrl[WRIST_JOINT] = q7 + kvkp * wk
-            mj_step(m, d)
-            sub[k] = sens[tadr]
+        q7 = self._step_physics(w0, (w - w0) / n, dt / n, self._q7_target)
         self._q7_target = q7
         self.t += dt
         self.tick_count += 1
@@ -446,6 +442,25 @@ class SimCell:
         if step.first_outflow and not info.first_outflow:
             info.first_outflow = True
             self.onset_tilt_true = theta
+
+    def _step_physics(self, w0: float, dw: float, h: float, q7: float) -> float:
+        """The tick's physics steps from wrist target ``q7``: the velocity ramps by ``dw`` per
+        step of ``h`` seconds from ``w0``; the torque sensors' values after each step go to
+        ``_tau_sub[1:]``. Returns the wrist target after the tick."""
+        v, kvkp = self._v, self._kv_over_kp
+        kern = self._substep_kernel
+        if kern is not None:  # the loop compiled, calling MuJoCo's C mj_step directly
+            return kern(self._mj_step, self._m_addr, self._d_addr, v.ctrl, v.sensordata, self._tau_adr, self._tau_sub,
+                        WRIST_JOINT, w0, dw, h, q7, kvkp)
+        m, d, sub, tadr, ctrl, sens = self.model, self.data, self._tau_sub, self._tau_idx, v.ctrl, v.sensordata
+        mj_step = mujoco.mj_step
+        for k in range(1, self.nsub + 1):
+            wk = w0 + dw * k
+            q7 += wk * h
+            ctrl[WRIST_JOINT] = q7 + kvkp * wk
+            mj_step(m, d)
+            sub[k] = sens[tadr]
+        return q7
 
     def _set_liquid_load(self, step) -> None:
         v = self._v
