@@ -475,6 +475,23 @@ class Container:
         self._ext_dt = math.pi / (_N_EXT_ROWS - 1)
         self._ext_dv = t.total_volume / (_N_EXT_LEVELS - 1)
 
+    def kernel_tables(self) -> tuple[np.ndarray, ...]:
+        """The per-tick tables as the liquid's compiled step takes them (built once, cached):
+        ``(V (rows, levels), D (rows, levels, 4): head, area, com x, com z, retained volume,
+        weir table, surface extent, constants: total volume, retained step, row step, extent
+        tilt step, extent volume step, rim radius, weir table top)``; do not write into them."""
+        tabs = getattr(self, "_kernel_tables", None)
+        if tabs is None:
+            g = self._t.grid
+            tabs = (np.ascontiguousarray(g["V"], dtype=float),
+                    np.ascontiguousarray(np.stack([g["eta"], g["As"], g["cx"], g["cz"]], axis=-1), dtype=float),
+                    np.ascontiguousarray(self._t.ret_volume, dtype=float), np.array(self._weir),
+                    np.array(self._ext),
+                    np.array([self.total_volume, self._ret_step, self._row_step, self._ext_dt, self._ext_dv,
+                              self.rim_radius, _WEIR_MAX_M]))
+            self._kernel_tables = tabs
+        return tabs
+
     # -- geometry of the cup -------------------------------------------------------------------
 
     def radius_at(self, z: float | np.ndarray) -> float | np.ndarray:

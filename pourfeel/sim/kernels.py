@@ -499,10 +499,422 @@ def _log_row(row: np.ndarray, cols: np.ndarray, t: float, q: np.ndarray, dq: np.
         row[cols[8 + j]] = scal[j]
 
 
+# ------------------------------------------------------------------------------------ the liquid
+
+# Liquid state S (float64): indices
+L_T, L_THETA, L_V, L_BETA, L_DBETA, L_BETAY, L_DBETAY, L_THETAS, L_HEAD, L_AREA = range(10)
+L_COMX, L_COMY, L_COMZ, L_VPAR, L_VPERP, L_RECEIVED, L_SPILLED, L_LASTLAND, L_HASPOSE = range(10, 19)
+L_POSE = 19  # 6 values: lip x, y, sin, cos of the tilt, pour direction x, y
+L_HASLIP, L_LIP = 25, 26  # 3 values
+L_FIRST_T, L_ONSET, L_NPARCELS = 29, 30, 31
+L_STATE = 32
+"""Length of the liquid's state vector."""
+# Liquid constants K: indices
+(K_C, K_ZETA, K_HW, K_EXIT, K_R, K_H, K_ZHDV, K_DAMPED, K_RRAD, K_RCX, K_RCY, K_RBOT, K_RTOP, K_RCAP,
+ K_RPIRR, K_RHO, K_G, K_XI, K_EMPTY, K_MAXSPEED2, K_MINAREA) = range(21)
+"""... receiver radius, centre x, y, bottom, rim height (NaN: none), capacity (NaN: none), pi r r;
+water density, gravity, the slosh mode's root, the empty volume, the largest squared speed of
+a motion, the smallest surface area (the liquid module's constants)."""
+K_SIZE = 21
+# Step outputs O: indices
+(O_DV, O_VEXIT, O_HEAD, O_THETAS, O_V1, O_MASS, O_COMX, O_COMY, O_COMZ, O_FX, O_FY, O_FZ, O_FIRST, O_LANDED,
+ O_LANDX, O_LANDY, O_RECEIVED, O_SPILLED) = range(18)
+O_SIZE = 18
+
+def _bisect_right(row: np.ndarray, x: float) -> int:
+    lo = 0
+    hi = row.shape[0]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if x < row[mid]:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+def _lookup_row(V: np.ndarray, D: np.ndarray, i: int, volume: float, out: np.ndarray, o: int) -> None:
+    top = V.shape[1] - 2
+    row = V[i]
+    j = _bisect_right_jit(row, volume) - 1
+    j = 0 if j < 0 else (top if j > top else j)
+    v0 = row[j]
+    dv = row[j + 1] - v0
+    f = (volume - v0) / dv if dv > 0.0 else 0.0
+    for c in range(4):
+        e0 = D[i, j, c]
+        out[o + c] = e0 + f * (D[i, j + 1, c] - e0)
+
+
+def _lookup(V: np.ndarray, D: np.ndarray, row_step: float, volume: float, theta: float,
+            scratch: np.ndarray) -> tuple[float, float, float, float]:
+    """``Container.lookup``: (head, surface area, com x, com z) of ``volume`` at surface tilt ``theta``."""
+    if theta <= 0.0:
+        theta = 0.0
+    elif theta >= math.pi:
+        theta = math.pi
+    x = theta / row_step
+    i = int(x)
+    if i >= V.shape[0] - 1:
+        i = V.shape[0] - 2
+    w = x - i
+    _lookup_row_jit(V, D, i, volume, scratch, 0)
+    _lookup_row_jit(V, D, i + 1, volume, scratch, 4)
+    a = scratch
+    return (a[0] + w * (a[4] - a[0]), a[1] + w * (a[5] - a[1]), a[2] + w * (a[6] - a[2]),
+            a[3] + w * (a[7] - a[3]))
+
+
+def _liquid_step(S: np.ndarray, K: np.ndarray, zh_tab: np.ndarray, P: np.ndarray, V: np.ndarray, D: np.ndarray,
+                 ret: np.ndarray, weir: np.ndarray, ext: np.ndarray, CT: np.ndarray, dt: float, theta: float,
+                 theta_rate: float, lx: float, ly: float, lz: float, dx: float, dy: float, load: np.ndarray,
+                 impact: np.ndarray, landed: np.ndarray, scratch: np.ndarray, O: np.ndarray) -> None:
+    """``Liquid.step`` (see :mod:`pourfeel.sim.liquid`): the same operations in the same order.
+
+    ``S`` the state (``L_*``), ``K`` the constants (``K_*``), ``zh_tab`` the hinge height per
+    volume step, ``P`` (capacity, 8) the parcels in flight (``S[L_NPARCELS]`` of them; the caller
+    keeps one row free), ``V`` ... ``CT`` the container's :meth:`kernel_tables`. ``load``,
+    ``impact``, ``landed`` (n,): the tick's receiver load samples (written when something
+    landed, ``O[O_LANDED]``). ``O`` receives the step's results (``O_*``).
+    """
+    total, ret_step, row_step, ext_dt, ext_dv, _rim, weir_top = CT[0], CT[1], CT[2], CT[3], CT[4], CT[5], CT[6]
+    _RHO, _G, _XI_1, _EMPTY, _MAX_SPEED2, _MIN_AREA = K[K_RHO], K[K_G], K[K_XI], K[K_EMPTY], K[K_MAXSPEED2], K[K_MINAREA]
+    t0 = S[L_T]
+    t1 = t0 + dt
+    theta0 = S[L_THETA]
+    v0 = S[L_V]
+    st = math.sin(theta)
+    ct = math.cos(theta)
+
+    # -- slosh: hinge motion -> impulses, then the exact damped response over the tick
+    x = v0 / K[K_ZHDV]
+    j = int(x)
+    top = zh_tab.shape[0] - 1
+    zh = zh_tab[top] if j >= top else zh_tab[j] + (x - j) * (zh_tab[j + 1] - zh_tab[j])
+    ax = -K[K_R]
+    az = zh - K[K_H]
+    if S[L_HASPOSE] == 0.0:
+        v_par = 0.0
+        v_perp = 0.0
+    else:
+        plx, ply, pst, pct, pdx, pdy = (S[L_POSE], S[L_POSE + 1], S[L_POSE + 2], S[L_POSE + 3], S[L_POSE + 4],
+                                        S[L_POSE + 5])
+        horiz = ax * ct + az * st
+        ph = ax * pct + az * pst
+        vx = (lx + horiz * dx - plx - ph * pdx) / dt
+        vy = (ly + horiz * dy - ply - ph * pdy) / dt
+        if vx * vx + vy * vy <= _MAX_SPEED2:
+            v_par = vx * dx + vy * dy
+            v_perp = vy * dx - vx * dy
+        else:  # a kinematic jump of the arm, not a motion: no impulse
+            v_par = S[L_VPAR]
+            v_perp = S[L_VPERP]
+    S[L_HASPOSE] = 1.0
+    S[L_POSE], S[L_POSE + 1], S[L_POSE + 2], S[L_POSE + 3], S[L_POSE + 4], S[L_POSE + 5] = lx, ly, st, ct, dx, dy
+
+    beta0 = S[L_BETA]
+    area0 = S[L_AREA]
+    if v0 > _EMPTY:
+        th_s = S[L_THETAS]
+        tha = -th_s if th_s < 0.0 else th_s
+        # Container.surface_extent_fast
+        if tha >= math.pi:
+            tha = math.pi
+        xe = tha / ext_dt
+        ie = int(xe)
+        if ie >= ext.shape[0] - 1:
+            ie = ext.shape[0] - 2
+        we = xe - ie
+        ye = v0 / ext_dv
+        if ye <= 0.0:
+            ye = 0.0
+        je = int(ye)
+        if je >= ext.shape[1] - 1:
+            je = ext.shape[1] - 2
+        fe = ye - je
+        ea = ext[ie, je] + fe * (ext[ie, je + 1] - ext[ie, je])
+        eb = ext[ie + 1, je] + fe * (ext[ie + 1, je + 1] - ext[ie + 1, je])
+        extent = ea + we * (eb - ea)
+        k = 2.0 * _XI_1 / (extent if extent > 1e-4 else 1e-4)
+        kh = k * v0 / (area0 if area0 > _MIN_AREA else _MIN_AREA)
+        th_kh = math.tanh(kh if kh < 40.0 else 40.0)
+        w2 = _G * k * th_kh
+        w = math.sqrt(w2)
+        frac = 2.0 * th_kh / ((_XI_1 * _XI_1 - 1.0) * kh)
+        length = 1.0 / (k * th_kh)
+        zw = K[K_ZETA] * w
+        db = S[L_DBETA] - (v_par - S[L_VPAR]) * k * th_kh
+        dby = S[L_DBETAY] - (v_perp - S[L_VPERP]) * k * th_kh
+        force = -2.0 * zw * theta_rate
+        beq = force / w2
+        wd = w * K[K_DAMPED]
+        e = math.exp(-zw * dt)
+        ph = wd * dt
+        cd = math.cos(ph)
+        sd = math.sin(ph) / wd
+        b = beta0 - beq
+        by = S[L_BETAY]
+        beta1 = e * (b * cd + (db + zw * b) * sd) + beq
+        db1 = e * (db * cd - (w2 * b + zw * db) * sd)
+        by1 = e * (by * cd + (dby + zw * by) * sd)
+        dby1 = e * (dby * cd - (w2 * by + zw * dby) * sd)
+        ddb1 = force - 2.0 * zw * db1 - w2 * beta1
+        ddby1 = -2.0 * zw * dby1 - w2 * by1
+    else:
+        frac = 0.0
+        length = 0.0
+        beta1 = db1 = by1 = dby1 = ddb1 = ddby1 = 0.0
+    S[L_VPAR] = v_par
+    S[L_VPERP] = v_perp
+
+    # -- outflow over the lip, at mid-tick (midpoint in tilt and in volume)
+    theta_s_mid = 0.5 * (theta0 + theta + beta0 + beta1)
+    dv = 0.0
+    v_exit = 0.0
+    if theta_s_mid > 0.0 and v0 > 0.0:
+        ts0 = S[L_THETAS]
+        if ts0 > 0.0 and area0 > _MIN_AREA:
+            area = area0
+            # Container.retained_volume_fast at ts0 and at theta_s_mid
+            r_a = _retained(ret, ret_step, total, ts0)
+            r_b = _retained(ret, ret_step, total, theta_s_mid)
+            eta = S[L_HEAD] + (r_a - r_b) / area
+        else:
+            eta, area, _cx, _cz = _lookup_jit(V, D, row_step, v0, theta_s_mid, scratch)
+            if area < _MIN_AREA:
+                area = _MIN_AREA
+        he = eta - K[K_HW]
+        if he > 0.0:
+            c = K[K_C]
+            he_mid = he - 0.5 * c * _weir_flow(weir, weir_top, he, theta_s_mid) * dt / area
+            if he_mid > 0.0:
+                dv = c * _weir_flow(weir, weir_top, he_mid, theta_s_mid) * dt
+                cap = he * area
+                if dv > cap:
+                    dv = cap
+                if dv > v0:
+                    dv = v0
+                v_exit = K[K_EXIT] * math.sqrt(2.0 * _G * he_mid)
+
+    first = 0.0
+    if dv > 0.0:
+        v1 = v0 - dv if dv < v0 else 0.0
+        S[L_V] = v1
+        if math.isnan(S[L_FIRST_T]):
+            S[L_FIRST_T] = t0
+            S[L_ONSET] = 0.5 * (theta0 + theta)
+            first = 1.0
+        _release(S, K, P, dv, dt, t0, t1, lx, ly, lz, dx, dy, v_exit)
+    else:
+        v1 = v0
+    S[L_HASLIP] = 1.0
+    S[L_LIP], S[L_LIP + 1], S[L_LIP + 2] = lx, ly, lz
+
+    # -- landings and the receiver load within the tick
+    received0 = S[L_RECEIVED]
+    spilled0 = S[L_SPILLED]
+    n = load.shape[0]
+    O[O_LANDED] = 0.0
+    O[O_LANDX] = math.nan
+    O[O_LANDY] = math.nan
+    if S[L_NPARCELS] > 0.0 and P[0, 0] < t1:
+        _land(S, K, P, t0, t1, impact, landed, O)
+        wg = _RHO * _G
+        acc = received0
+        for i in range(n):
+            dvj = landed[i]
+            load[i] = wg * (acc + 0.5 * dvj) + impact[i]
+            acc += dvj
+        O[O_LANDED] = 1.0
+
+    # -- the liquid body at the end of the tick
+    theta_s1 = theta + beta1
+    if v1 > _EMPTY:
+        if theta_s1 >= 0.0:
+            head, area, cx, cz = _lookup_jit(V, D, row_step, v1, theta_s1, scratch)
+        else:
+            head, area, cx, cz = _lookup_jit(V, D, row_step, v1, -theta_s1, scratch)
+            cx = -cx
+    else:
+        head, area, cx, cz = -K[K_H], area0, 0.0, 0.0
+    S[L_HEAD] = head
+    S[L_AREA] = area
+    S[L_COMX] = cx
+    S[L_COMY] = frac * length * by1
+    S[L_COMZ] = cz
+    S[L_THETAS] = theta_s1
+    S[L_THETA] = theta
+    S[L_T] = t1
+    S[L_BETA], S[L_DBETA], S[L_BETAY], S[L_DBETAY] = beta1, db1, by1, dby1
+
+    mass = _RHO * v1
+    ml = mass * frac * length
+    # a rigid body at the COM misses the sloshing mass's own acceleration along the surface
+    # tangent (cos theta, 0, sin theta) and across it; the jet pushes back along -tangent
+    f_t = -ml * ddb1 - _RHO * dv / dt * v_exit
+    O[O_DV], O[O_VEXIT], O[O_HEAD], O[O_THETAS], O[O_V1], O[O_MASS] = dv, v_exit, head, theta_s1, v1, mass
+    O[O_COMX], O[O_COMY], O[O_COMZ] = S[L_COMX], S[L_COMY], S[L_COMZ]
+    O[O_FX], O[O_FY], O[O_FZ] = f_t * ct, -ml * ddby1, f_t * st
+    O[O_FIRST] = first
+    O[O_RECEIVED] = S[L_RECEIVED] - received0
+    O[O_SPILLED] = S[L_SPILLED] - spilled0
+
+
+def _retained_py(ret: np.ndarray, ret_step: float, total: float, theta: float) -> float:
+    if theta <= 0.0:
+        return total
+    x = theta / ret_step
+    i = int(x)
+    if i >= ret.shape[0] - 1:
+        return ret[ret.shape[0] - 1]
+    f = x - i
+    return ret[i] + f * (ret[i + 1] - ret[i])
+
+
+def _weir_flow_py(weir: np.ndarray, weir_top: float, head: float, theta: float) -> float:
+    if head <= 0.0:
+        return 0.0
+    s = math.sin(theta)
+    if s < 1e-6:
+        s = 1e-6
+    hp = head / s
+    nw = weir.shape[0] - 1
+    if hp >= weir_top:
+        g = weir[nw] * (weir_top / hp) ** 1.5
+    else:
+        x = math.sqrt(hp / weir_top) * nw
+        i = int(x)
+        g = weir[i] + (x - i) * (weir[i + 1] - weir[i]) if i < nw else weir[nw]
+    return head * head / math.sqrt(s) * g
+
+
+def _release_py(S: np.ndarray, K: np.ndarray, P: np.ndarray, dv: float, dt: float, t0: float, t1: float,
+                lx: float, ly: float, lz: float, dx: float, dy: float, v_exit: float) -> None:
+    """Turn this tick's outflow into a parcel and find where and when it lands."""
+    _G, _MAX_SPEED2 = K[K_G], K[K_MAXSPEED2]
+    px, py, pz = lx, ly, lz
+    vlx = vly = vlz = 0.0
+    if S[L_HASLIP] != 0.0:
+        p0, p1, p2 = S[L_LIP], S[L_LIP + 1], S[L_LIP + 2]
+        vlx, vly, vlz = (lx - p0) / dt, (ly - p1) / dt, (lz - p2) / dt
+        if vlx * vlx + vly * vly + vlz * vlz <= _MAX_SPEED2:
+            px, py, pz = 0.5 * (lx + p0), 0.5 * (ly + p1), 0.5 * (lz + p2)
+        else:
+            vlx = vly = vlz = 0.0
+    vx, vy, vz = v_exit * dx + vlx, v_exit * dy + vly, vlz
+    radius = K[K_RRAD]
+    cxr, cyr = K[K_RCX], K[K_RCY]
+    surf = K[K_RBOT] + S[L_RECEIVED] / K[K_RPIRR]
+    drop = pz - surf
+    if drop > 0.0:
+        vimp = math.sqrt(vz * vz + 2.0 * _G * drop)
+        tf = (vz + vimp) / _G
+    else:
+        vimp, tf = abs(vz), 0.0
+    xl, yl = px + vx * tf, py + vy * tf
+    r2 = radius * radius
+    inside = (xl - cxr) ** 2 + (yl - cyr) ** 2 <= r2
+    rtop = K[K_RTOP]
+    if inside and not math.isnan(rtop):
+        # the stream must also pass through the opening at the rim
+        rim = K[K_RBOT] + rtop
+        if pz > rim:
+            tr = (vz + math.sqrt(vz * vz + 2.0 * _G * (pz - rim))) / _G
+            inside = (px + vx * tr - cxr) ** 2 + (py + vy * tr - cyr) ** 2 <= r2
+    start = t0 + tf
+    if start < S[L_LASTLAND]:
+        start = S[L_LASTLAND]  # keep parcels ordered by landing start
+    S[L_LASTLAND] = start
+    k = int(S[L_NPARCELS])
+    P[k, 0], P[k, 1], P[k, 2], P[k, 3] = start, start + (t1 - t0), dv, dv
+    P[k, 4], P[k, 5], P[k, 6], P[k, 7] = vimp, xl, yl, 1.0 if inside else 0.0
+    S[L_NPARCELS] = k + 1
+
+
+def _land_py(S: np.ndarray, K: np.ndarray, P: np.ndarray, t0: float, t1: float, impact: np.ndarray,
+             landed: np.ndarray, O: np.ndarray) -> None:
+    """Land what reaches the receiver's surface (or the floor) within [t0, t1]."""
+    _RHO = K[K_RHO]
+    n = impact.shape[0]
+    for j in range(n):
+        impact[j] = 0.0
+        landed[j] = 0.0
+    delta = (t1 - t0) / n
+    cap = K[K_RCAP]
+    has_cap = not math.isnan(cap)
+    done = 0
+    npar = int(S[L_NPARCELS])
+    for q in range(npar):
+        a = P[q, 0]
+        if a >= t1:
+            break
+        b = P[q, 1]
+        lo = a if a > t0 else t0
+        if b <= t1:
+            portion = P[q, 2]
+            P[q, 2] = 0.0
+            done += 1
+            hi = b
+        else:
+            hi = t1
+            portion = P[q, 3] * (hi - lo) / (b - a)
+            if portion > P[q, 2]:
+                portion = P[q, 2]
+            P[q, 2] -= portion
+        O[O_LANDX] = P[q, 5]
+        O[O_LANDY] = P[q, 6]
+        if P[q, 7] == 0.0:
+            S[L_SPILLED] += portion
+            continue
+        inside = portion
+        if has_cap and S[L_RECEIVED] + portion > cap:
+            inside = max(cap - S[L_RECEIVED], 0.0)
+            S[L_SPILLED] += portion - inside
+        S[L_RECEIVED] += inside
+        if inside <= 0.0 or hi <= lo:
+            continue
+        # spread over the load samples: uniform rate between lo and hi
+        rate = inside / (hi - lo)
+        flux = _RHO * P[q, 4] * rate / delta  # impact force while landing [N], per unit overlap
+        x0 = (lo - t0) / delta
+        x1 = (hi - t0) / delta
+        j0 = int(x0)
+        j1 = int(x1)
+        if j1 >= n:
+            j1 = n - 1
+        if j0 >= j1:
+            ov = hi - lo
+            landed[j0] += rate * ov
+            impact[j0] += flux * ov
+            continue
+        ov = (j0 + 1 - x0) * delta
+        landed[j0] += rate * ov
+        impact[j0] += flux * ov
+        full_v = rate * delta
+        full_f = flux * delta
+        for j in range(j0 + 1, j1):
+            landed[j] += full_v
+            impact[j] += full_f
+        ov = (x1 - j1) * delta
+        landed[j1] += rate * ov
+        impact[j1] += flux * ov
+    if done:  # drop the parcels that have landed completely, keeping the order
+        w = 0
+        for q in range(npar):
+            if P[q, 2] > 0.0 or P[q, 0] >= t1:
+                if w != q:
+                    for c in range(8):
+                        P[w, c] = P[q, c]
+                w += 1
+        S[L_NPARCELS] = w
+
+
 # -------------------------------------------------------------------------------- compilation
 
 _A3 = _f8[:, :, ::1]
 _SIGS: dict[str, tuple[Callable, tuple]] = {
+    "liquid_step": (_liquid_step, (nt.void(_A1, _A1, _A1, _A2, _A2, _A3, _A1, _A1, _A2, _A1, _f8, _f8, _f8, _f8, _f8,
+                                           _f8, _f8, _f8, _A1, _A1, _A1, _A1, _A1),)),
     "substeps": (_substeps, (_f8(_i8, _i8, _i8, _A1, _A1, _i8[::1], _A2, _i8, _f8, _f8, _f8, _f8, _f8),)),
     "torque_block": (_torque_block, (nt.void(_A2, _A2, _A2, _A1, _A1, _A1, _A2, _i8, _f8, _A2, _i8,
                                              _A2),)),
@@ -524,6 +936,14 @@ _grasp_split_jit = numba.njit(cache=False, error_model="numpy")(_grasp_split)
 """The split as called from inside :func:`held_wrench_split` (compiled into it)."""
 _compression_jit = numba.njit(cache=False, error_model="numpy")(_compression)
 """The compression as called from inside :func:`electrodes` (compiled into it)."""
+_bisect_right_jit = numba.njit(cache=False)(_bisect_right)
+_lookup_row_jit = numba.njit(cache=False)(_lookup_row)
+_lookup_jit = numba.njit(cache=False)(_lookup)
+_retained = numba.njit(cache=False)(_retained_py)
+_weir_flow = numba.njit(cache=False)(_weir_flow_py)
+_release = numba.njit(cache=False)(_release_py)
+_land = numba.njit(cache=False)(_land_py)
+"""Pieces of :func:`liquid_step` (compiled into it)."""
 
 _lock = threading.Lock()
 _ready: dict[str, Any] = {}

@@ -60,6 +60,7 @@ import numpy as np
 
 from pourfeel.config import Params, param
 from pourfeel.errors import ConfigError
+from pourfeel.sim import kernels
 from pourfeel.sim.container import Container
 from pourfeel.units import GRAVITY, WATER_DENSITY
 
@@ -304,6 +305,47 @@ _NAN_XY = np.array(_NAN2)
 _NAN_XY.flags.writeable = False
 
 
+def _state(i: int, doc: str) -> property:
+    """A float of the liquid's state vector (what the compiled step reads and writes)."""
+
+    def get(self: Liquid) -> float:
+        return float(self._S[i])
+
+    def set_(self: Liquid, value: float) -> None:
+        self._S[i] = value
+
+    return property(get, set_, doc=doc)
+
+
+def _optional(flag: int, i: int, k: int) -> property:
+    """A tuple of ``k`` floats of the state vector, or None while its flag is 0."""
+
+    def get(self: Liquid) -> tuple | None:
+        return tuple(self._S[i:i + k].tolist()) if self._S[flag] else None
+
+    def set_(self: Liquid, value: tuple | None) -> None:
+        if value is None:
+            self._S[flag] = 0.0
+        else:
+            self._S[flag] = 1.0
+            self._S[i:i + k] = value
+
+    return property(get, set_)
+
+
+def _maybe(i: int, doc: str) -> property:
+    """A float of the state vector, None while it is NaN."""
+
+    def get(self: Liquid) -> float | None:
+        x = float(self._S[i])
+        return None if math.isnan(x) else x
+
+    def set_(self: Liquid, value: float | None) -> None:
+        self._S[i] = math.nan if value is None else value
+
+    return property(get, set_, doc=doc)
+
+
 class Liquid:
     """The water of one pour: source container, stream, receiver, spill.
 
@@ -315,6 +357,37 @@ class Liquid:
         t0: clock at the start [s].
     """
 
+    # the state lives in one float64 vector (kernels.L_*) that the compiled step advances
+    _t = _state(kernels.L_T, "clock [s]")
+    _theta = _state(kernels.L_THETA, "container tilt [rad]")
+    _v = _state(kernels.L_V, "source volume [m^3]")
+    _beta = _state(kernels.L_BETA, "slosh angle [rad]")
+    _dbeta = _state(kernels.L_DBETA, "its rate [rad/s]")
+    _beta_y = _state(kernels.L_BETAY, "cross slosh angle [rad]")
+    _dbeta_y = _state(kernels.L_DBETAY, "its rate [rad/s]")
+    _theta_s = _state(kernels.L_THETAS, "surface tilt [rad]")
+    _head = _state(kernels.L_HEAD, "head above the lip [m]")
+    _area = _state(kernels.L_AREA, "surface area [m^2]")
+    _v_par = _state(kernels.L_VPAR, "hinge speed along the pour direction [m/s]")
+    _v_perp = _state(kernels.L_VPERP, "and across it [m/s]")
+    _received = _state(kernels.L_RECEIVED, "received volume [m^3]")
+    _spilled = _state(kernels.L_SPILLED, "spilled volume [m^3]")
+    _last_land = _state(kernels.L_LASTLAND, "landing start of the latest parcel [s]")
+    _prev_pose = _optional(kernels.L_HASPOSE, kernels.L_POSE, 6)
+    _prev_lip = _optional(kernels.L_HASLIP, kernels.L_LIP, 3)
+    first_outflow_time = _maybe(kernels.L_FIRST_T, "Time [s] at the start of the tick in which water first left the "
+                                "lip (None before).")
+    onset_tilt = _maybe(kernels.L_ONSET, "Container tilt [rad] (mid-tick) when water first left the lip (None before).")
+
+    @property
+    def _com(self) -> tuple[float, float, float]:
+        S = self._S
+        return (float(S[kernels.L_COMX]), float(S[kernels.L_COMY]), float(S[kernels.L_COMZ]))
+
+    @_com.setter
+    def _com(self, value: tuple[float, float, float]) -> None:
+        self._S[kernels.L_COMX:kernels.L_COMZ + 1] = value
+
     def __init__(
         self,
         container: Container,
@@ -323,6 +396,8 @@ class Liquid:
         theta0: float = 0.0,
         t0: float = 0.0,
     ) -> None:
+        self._S = np.zeros(kernels.L_STATE)
+        self._S[kernels.L_FIRST_T] = self._S[kernels.L_ONSET] = math.nan
         self.container = container
         self.params = params if params is not None else LiquidParams()
         if not 0.0 <= initial_volume <= container.total_volume * (1 + 1e-12):
@@ -345,9 +420,9 @@ class Liquid:
         self._v = float(initial_volume)
         self._received = 0.0
         self._spilled = 0.0
-        # the stream: [land_start, land_end, remaining, total, v_impact, x, y, inside], ordered
-        # by landing start; plain lists because this is the per-tick hot path
-        self._parcels: list[list] = []
+        # the stream: rows [land_start, land_end, remaining, total, v_impact, x, y, inside],
+        # ordered by landing start; the first _S[L_NPARCELS] rows are in flight
+        self._P = np.zeros((64, 8))
         self._last_land = -math.inf
         self._t = float(t0)
         self._theta = float(theta0)
@@ -360,10 +435,6 @@ class Liquid:
         self._prev_lip: tuple[float, float, float] | None = None
         self._v_par = 0.0
         self._v_perp = 0.0
-        self.first_outflow_time: float | None = None
-        """Time [s] at the start of the tick in which water first left the lip (None before)."""
-        self.onset_tilt: float | None = None
-        """Container tilt [rad] (mid-tick) when water first left the lip (None before)."""
         self._head, self._area, cx, cz = container.lookup(self._v, self._theta_s)
         self._com = (cx, 0.0, cz)
         # hinge height of the upright-equivalent pendulum vs volume (uniform volume grid)
@@ -375,13 +446,21 @@ class Liquid:
             depth = container.upright_fill_height(vol)
             _, _, length, bob = _mode(float(container.radius_at(depth)), depth)
             zh.append(min(max(bob + length, 0.0), 3.0 * self._H))
-        self._zh = zh
-        self._zh_top = n - 1
+        self._zh = np.array(zh)
         self._damped = math.sqrt(1.0 - self._zeta**2)
         self._n_cache, self._dt_cache = 0, -1.0
         self._load_key: tuple[int, float] = (-1, -1.0)
         self._load_arr = np.zeros(0)
         self._zeros = np.zeros(0)
+        self._tables = container.kernel_tables()
+        self._K = np.zeros(kernels.K_SIZE)
+        self._K[:8] = (self._c, self._zeta, self._hw, self._exit, self._R, self._H, self._zh_dv, self._damped)
+        self._K[kernels.K_RHO:] = (_RHO, _G, XI_1, _EMPTY_M3, _MAX_SPEED2, _MIN_AREA)
+        self._K_receiver: ReceiverGeometry | None = None
+        self._O = np.zeros(kernels.O_SIZE)
+        self._scratch = np.zeros(8)
+        self._bufs: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._kernel = kernels.kernel("liquid_step")
 
     # -- state ---------------------------------------------------------------------------------
 
@@ -398,7 +477,7 @@ class Liquid:
     @property
     def in_flight_volume(self) -> float:
         """Water in the stream, between the lip and where it lands [m^3]."""
-        return math.fsum(p[2] for p in self._parcels)
+        return math.fsum(self._P[: int(self._S[kernels.L_NPARCELS]), 2].tolist())
 
     @property
     def received_volume(self) -> float:
@@ -520,136 +599,27 @@ class Liquid:
             dx, dy, _ = pour_dir_w.tolist()
         else:
             dx, dy = float(pour_dir_w[0]), float(pour_dir_w[1])
-        container = self.container
-        t0 = self._t
-        t1 = t0 + dt
-        theta0 = self._theta
-        v0 = self._v
-        st, ct = math.sin(theta), math.cos(theta)
-
-        # -- slosh: hinge motion -> impulses, then the exact damped response over the tick ----
-        x = v0 / self._zh_dv
-        j = int(x)
-        zh_tab = self._zh
-        zh = zh_tab[-1] if j >= self._zh_top else zh_tab[j] + (x - j) * (zh_tab[j + 1] - zh_tab[j])
-        # hinge = lip + (0 - R) x_c + (zh - H) z_c, with x_c = c d - s e_z, z_c = s d + c e_z;
-        # the previous pose is re-evaluated with this tick's zh so that the difference is the
-        # velocity of one material point (the hinge height drifts as the cup drains)
-        ax, az = -self._R, zh - self._H
-        prev = self._prev_pose
-        if prev is None:
-            v_par = v_perp = 0.0
-        else:
-            plx, ply, pst, pct, pdx, pdy = prev
-            horiz = ax * ct + az * st
-            ph = ax * pct + az * pst
-            vx = (lx + horiz * dx - plx - ph * pdx) / dt
-            vy = (ly + horiz * dy - ply - ph * pdy) / dt
-            if vx * vx + vy * vy <= _MAX_SPEED2:
-                v_par = vx * dx + vy * dy
-                v_perp = vy * dx - vx * dy
-            else:
-                # a kinematic jump of the arm, not a motion: no impulse
-                v_par, v_perp = self._v_par, self._v_perp
-        self._prev_pose = (lx, ly, st, ct, dx, dy)
-
-        beta0 = self._beta
-        if v0 > _EMPTY_M3:
-            # equivalent cylinder of the current body (see module docstring)
-            ext = container.surface_extent_fast(v0, abs(self._theta_s))
-            k = 2.0 * XI_1 / (ext if ext > 1e-4 else 1e-4)
-            kh = k * v0 / (self._area if self._area > _MIN_AREA else _MIN_AREA)
-            th_kh = math.tanh(kh if kh < 40.0 else 40.0)
-            w2 = _G * k * th_kh
-            w = math.sqrt(w2)
-            frac = 2.0 * th_kh / ((XI_1 * XI_1 - 1.0) * kh)
-            length = 1.0 / (k * th_kh)
-            zw = self._zeta * w
-            db = self._dbeta - (v_par - self._v_par) * k * th_kh
-            dby = self._dbeta_y - (v_perp - self._v_perp) * k * th_kh
-            force = -2.0 * zw * theta_rate
-            beq = force / w2
-            wd = w * self._damped
-            e = math.exp(-zw * dt)
-            ph = wd * dt
-            cd, sd = math.cos(ph), math.sin(ph) / wd
-            b = beta0 - beq
-            by = self._beta_y
-            beta1 = e * (b * cd + (db + zw * b) * sd) + beq
-            db1 = e * (db * cd - (w2 * b + zw * db) * sd)
-            by1 = e * (by * cd + (dby + zw * by) * sd)
-            dby1 = e * (dby * cd - (w2 * by + zw * dby) * sd)
-            ddb1 = force - 2.0 * zw * db1 - w2 * beta1
-            ddby1 = -2.0 * zw * dby1 - w2 * by1
-        else:
-            frac = length = 0.0
-            beta1 = db1 = by1 = dby1 = ddb1 = ddby1 = 0.0
-        self._v_par, self._v_perp = v_par, v_perp
-
-        # -- outflow over the lip, at mid-tick (midpoint in tilt and in volume) -------------
-        theta_s_mid = 0.5 * (theta0 + theta + beta0 + beta1)
-        dv = 0.0
-        v_exit = 0.0
-        if theta_s_mid > 0.0 and v0 > 0.0:
-            ts0 = self._theta_s
-            if ts0 > 0.0 and self._area > _MIN_AREA:
-                # the head follows the retained volume as the surface turns: d eta = -dV_ret / A_s
-                area = self._area
-                eta = (
-                    self._head
-                    + (
-                        container.retained_volume_fast(ts0)
-                        - container.retained_volume_fast(theta_s_mid)
-                    )
-                    / area
-                )
-            else:
-                eta, area, _, _ = container.lookup(v0, theta_s_mid)
-                if area < _MIN_AREA:
-                    area = _MIN_AREA
-            he = eta - self._hw
-            if he > 0.0:
-                c = self._c
-                weir = container.weir_flow
-                he_mid = he - 0.5 * c * weir(he, theta_s_mid) * dt / area
-                if he_mid > 0.0:
-                    dv = c * weir(he_mid, theta_s_mid) * dt
-                    cap = he * area
-                    if dv > cap:
-                        dv = cap
-                    if dv > v0:
-                        dv = v0
-                    v_exit = self._exit * math.sqrt(2.0 * _G * he_mid)
-
-        first = False
-        if dv > 0.0:
-            v1 = v0 - dv if dv < v0 else 0.0
-            self._v = v1
-            if self.first_outflow_time is None:
-                self.first_outflow_time = t0
-                self.onset_tilt = 0.5 * (theta0 + theta)
-                first = True
-            self._release(dv, dt, t0, t1, lx, ly, lz, dx, dy, v_exit, receiver)
-        else:
-            v1 = v0
-        self._prev_lip = (lx, ly, lz)
-
-        # -- landings and the receiver load within the tick ----------------------------------
-        received0 = self._received
-        spilled0 = self._spilled
+        if receiver is not self._K_receiver:
+            self._set_receiver(receiver)
+        S, P = self._S, self._P
+        if S[kernels.L_NPARCELS] >= P.shape[0] - 1:  # keep a free row for this tick's parcel
+            self._P = P = np.concatenate([P, np.zeros_like(P)])
         n = self._n_cache if dt == self._dt_cache else self._samples(dt)
-        parcels = self._parcels
-        if parcels and parcels[0][0] < t1:
-            impact, landed, land_xy = self._land(t0, t1, n, receiver)
-            wg = _RHO * _G
-            load = []
-            acc = received0
-            for dvj, imp in zip(landed, impact, strict=True):
-                load.append(wg * (acc + 0.5 * dvj) + imp)
-                acc += dvj
-            receiver_load = np.array(load)
-            impact_arr = np.array(impact)
-            landing_xy = np.array(land_xy)
+        bufs = self._bufs.get(n)
+        if bufs is None:
+            bufs = self._bufs[n] = (np.zeros(n), np.zeros(n), np.zeros(n))
+        load, impact, landed = bufs
+        O = self._O
+        received0 = S[kernels.L_RECEIVED]
+        V, D, ret, weir, ext, CT = self._tables
+        self._kernel(S, self._K, self._zh, P, V, D, ret, weir, ext, CT, float(dt), float(theta), float(theta_rate),
+                     lx, ly, lz, dx, dy, load, impact, landed, self._scratch, O)
+        (dv, v_exit, head, theta_s1, v1, mass, cx, cy, cz, fx, fy, fz, first, was_landed, land_x, land_y, d_rec,
+         d_spill) = O.tolist()
+        if was_landed:
+            receiver_load = load.copy()
+            impact_arr = impact.copy()
+            landing_xy = np.array((land_x, land_y))
         else:
             if self._load_key != (n, received0):
                 # nothing lands: one shared read-only array per (samples, received volume)
@@ -662,31 +632,8 @@ class Liquid:
             receiver_load = self._load_arr
             impact_arr = self._zeros
             landing_xy = _NAN_XY
-
-        # -- the liquid body at the end of the tick ------------------------------------------
-        theta_s1 = theta + beta1
-        if v1 > _EMPTY_M3:
-            if theta_s1 >= 0.0:
-                head, area, cx, cz = container.lookup(v1, theta_s1)
-            else:
-                head, area, cx, cz = container.lookup(v1, -theta_s1)
-                cx = -cx
-        else:
-            head, area, cx, cz = -self._H, self._area, 0.0, 0.0
-        self._head, self._area = head, area
-        self._com = (cx, frac * length * by1, cz)
-        self._theta_s = theta_s1
-        self._theta = theta
-        self._t = t1
-        self._beta, self._dbeta, self._beta_y, self._dbeta_y = beta1, db1, by1, dby1
-
-        mass = _RHO * v1
-        ml = mass * frac * length
-        # a rigid body at the COM misses the sloshing mass's own acceleration along the surface
-        # tangent (cos theta, 0, sin theta) and across it; the jet pushes back along -tangent
-        f_t = -ml * ddb1 - _RHO * dv / dt * v_exit
         return LiquidStep(
-            t1,
+            float(S[kernels.L_T]),
             dv,
             dv / dt,
             head,
@@ -694,142 +641,30 @@ class Liquid:
             theta_s1,
             v1,
             mass,
-            np.array(self._com),
-            np.array((f_t * ct, -ml * ddby1, f_t * st)),
+            np.array((cx, cy, cz)),
+            np.array((fx, fy, fz)),
             receiver_load,
             impact_arr,
             dt / n,
             landing_xy,
-            self._received - received0,
-            self._spilled - spilled0,
-            first,
+            d_rec,
+            d_spill,
+            first != 0.0,
         )
+
+    def _set_receiver(self, rc: ReceiverGeometry) -> None:
+        """The receiver's constants for the compiled step (set when another receiver is passed)."""
+        K = self._K
+        K[kernels.K_RRAD] = rc.inner_radius_m
+        K[kernels.K_RCX], K[kernels.K_RCY] = rc.center_xy_m
+        K[kernels.K_RBOT] = rc.bottom_z_m
+        K[kernels.K_RTOP] = math.nan if rc.inner_height_m is None else rc.inner_height_m
+        K[kernels.K_RCAP] = math.nan if rc.inner_height_m is None else rc.area_m2 * rc.inner_height_m
+        K[kernels.K_RPIRR] = math.pi * rc.inner_radius_m * rc.inner_radius_m
+        self._K_receiver = rc
 
     def _samples(self, dt: float) -> int:
         """Load samples per tick for ``dt`` (cached for the usual constant tick)."""
         n = max(1, int(dt / self._period + 0.5))
         self._n_cache, self._dt_cache = n, dt
         return n
-
-    # -- stream internals ----------------------------------------------------------------------
-
-    def _release(
-        self,
-        dv: float,
-        dt: float,
-        t0: float,
-        t1: float,
-        lx: float,
-        ly: float,
-        lz: float,
-        dx: float,
-        dy: float,
-        v_exit: float,
-        rc: ReceiverGeometry,
-    ) -> None:
-        """Turn this tick's outflow into a parcel and find where and when it lands."""
-        prev = self._prev_lip
-        px, py, pz = lx, ly, lz
-        vlx = vly = vlz = 0.0
-        if prev is not None:
-            vlx, vly, vlz = (lx - prev[0]) / dt, (ly - prev[1]) / dt, (lz - prev[2]) / dt
-            if vlx * vlx + vly * vly + vlz * vlz <= _MAX_SPEED2:
-                px, py, pz = 0.5 * (lx + prev[0]), 0.5 * (ly + prev[1]), 0.5 * (lz + prev[2])
-            else:
-                vlx = vly = vlz = 0.0
-        vx, vy, vz = v_exit * dx + vlx, v_exit * dy + vly, vlz
-        radius = rc.inner_radius_m
-        cxr, cyr = rc.center_xy_m
-        surf = rc.bottom_z_m + self._received / (math.pi * radius * radius)
-        drop = pz - surf
-        if drop > 0.0:
-            vimp = math.sqrt(vz * vz + 2.0 * _G * drop)
-            tf = (vz + vimp) / _G
-        else:
-            vimp, tf = abs(vz), 0.0
-        xl, yl = px + vx * tf, py + vy * tf
-        r2 = radius * radius
-        inside = (xl - cxr) ** 2 + (yl - cyr) ** 2 <= r2
-        if inside and rc.inner_height_m is not None:
-            # the stream must also pass through the opening at the rim
-            rim = rc.bottom_z_m + rc.inner_height_m
-            if pz > rim:
-                tr = (vz + math.sqrt(vz * vz + 2.0 * _G * (pz - rim))) / _G
-                inside = (px + vx * tr - cxr) ** 2 + (py + vy * tr - cyr) ** 2 <= r2
-        start = t0 + tf
-        if start < self._last_land:
-            start = self._last_land  # keep parcels ordered by landing start
-        self._last_land = start
-        self._parcels.append([start, start + (t1 - t0), dv, dv, vimp, xl, yl, inside])
-
-    def _land(
-        self, t0: float, t1: float, n: int, rc: ReceiverGeometry
-    ) -> tuple[list[float], list[float], tuple[float, float]]:
-        """Land what reaches the receiver's surface (or the floor) within [t0, t1].
-
-        Returns the impact force per load sample [N], the received volume per sample [m^3] and
-        the last landing point.
-        """
-        impact = [0.0] * n
-        landed = [0.0] * n
-        delta = (t1 - t0) / n
-        cap = None
-        if rc.inner_height_m is not None:
-            cap = rc.area_m2 * rc.inner_height_m
-        land_xy = _NAN2
-        done = 0
-        for p in self._parcels:
-            a = p[0]
-            if a >= t1:
-                break
-            b = p[1]
-            lo = a if a > t0 else t0
-            if b <= t1:
-                portion = p[2]
-                p[2] = 0.0
-                done += 1
-                hi = b
-            else:
-                hi = t1
-                portion = p[3] * (hi - lo) / (b - a)
-                if portion > p[2]:
-                    portion = p[2]
-                p[2] -= portion
-            land_xy = (p[5], p[6])
-            if not p[7]:
-                self._spilled += portion
-                continue
-            inside = portion
-            if cap is not None and self._received + portion > cap:
-                inside = max(cap - self._received, 0.0)
-                self._spilled += portion - inside
-            self._received += inside
-            if inside <= 0.0 or hi <= lo:
-                continue
-            # spread over the load samples: uniform rate between lo and hi
-            rate = inside / (hi - lo)
-            flux = _RHO * p[4] * rate / delta  # impact force while landing [N], per unit overlap
-            x0 = (lo - t0) / delta
-            x1 = (hi - t0) / delta
-            j0 = int(x0)
-            j1 = int(x1)
-            if j1 >= n:
-                j1 = n - 1
-            if j0 >= j1:
-                ov = hi - lo
-                landed[j0] += rate * ov
-                impact[j0] += flux * ov
-                continue
-            ov = (j0 + 1 - x0) * delta
-            landed[j0] += rate * ov
-            impact[j0] += flux * ov
-            full_v, full_f = rate * delta, flux * delta
-            for j in range(j0 + 1, j1):
-                landed[j] += full_v
-                impact[j] += full_f
-            ov = (x1 - j1) * delta
-            landed[j1] += rate * ov
-            impact[j1] += flux * ov
-        if done:
-            self._parcels = [p for p in self._parcels if p[2] > 0.0 or p[0] >= t1]
-        return impact, landed, land_xy
