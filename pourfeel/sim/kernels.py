@@ -568,14 +568,14 @@ def _lookup(V: np.ndarray, D: np.ndarray, row_step: float, volume: float, theta:
 def _liquid_step(S: np.ndarray, K: np.ndarray, zh_tab: np.ndarray, P: np.ndarray, V: np.ndarray, D: np.ndarray,
                  ret: np.ndarray, weir: np.ndarray, ext: np.ndarray, CT: np.ndarray, dt: float, theta: float,
                  theta_rate: float, lx: float, ly: float, lz: float, dx: float, dy: float, load: np.ndarray,
-                 impact: np.ndarray, landed: np.ndarray, scratch: np.ndarray, O: np.ndarray) -> None:
+                 impact: np.ndarray, landed: np.ndarray, scratch: np.ndarray, out: np.ndarray) -> None:
     """``Liquid.step`` (see :mod:`pourfeel.sim.liquid`): the same operations in the same order.
 
     ``S`` the state (``L_*``), ``K`` the constants (``K_*``), ``zh_tab`` the hinge height per
     volume step, ``P`` (capacity, 8) the parcels in flight (``S[L_NPARCELS]`` of them; the caller
     keeps one row free), ``V`` ... ``CT`` the container's :meth:`kernel_tables`. ``load``,
     ``impact``, ``landed`` (n,): the tick's receiver load samples (written when something
-    landed, ``O[O_LANDED]``). ``O`` receives the step's results (``O_*``).
+    landed, ``out[O_LANDED]``). ``out`` receives the step's results (``O_*``).
     """
     total, ret_step, row_step, ext_dt, ext_dv, _rim, weir_top = CT[0], CT[1], CT[2], CT[3], CT[4], CT[5], CT[6]
     _RHO, _G, _XI_1, _EMPTY, _MAX_SPEED2, _MIN_AREA = K[K_RHO], K[K_G], K[K_XI], K[K_EMPTY], K[K_MAXSPEED2], K[K_MINAREA]
@@ -714,18 +714,18 @@ def _liquid_step(S: np.ndarray, K: np.ndarray, zh_tab: np.ndarray, P: np.ndarray
     received0 = S[L_RECEIVED]
     spilled0 = S[L_SPILLED]
     n = load.shape[0]
-    O[O_LANDED] = 0.0
-    O[O_LANDX] = math.nan
-    O[O_LANDY] = math.nan
+    out[O_LANDED] = 0.0
+    out[O_LANDX] = math.nan
+    out[O_LANDY] = math.nan
     if S[L_NPARCELS] > 0.0 and P[0, 0] < t1:
-        _land(S, K, P, t0, t1, impact, landed, O)
+        _land(S, K, P, t0, t1, impact, landed, out)
         wg = _RHO * _G
         acc = received0
         for i in range(n):
             dvj = landed[i]
             load[i] = wg * (acc + 0.5 * dvj) + impact[i]
             acc += dvj
-        O[O_LANDED] = 1.0
+        out[O_LANDED] = 1.0
 
     # -- the liquid body at the end of the tick
     theta_s1 = theta + beta1
@@ -752,12 +752,12 @@ def _liquid_step(S: np.ndarray, K: np.ndarray, zh_tab: np.ndarray, P: np.ndarray
     # a rigid body at the COM misses the sloshing mass's own acceleration along the surface
     # tangent (cos theta, 0, sin theta) and across it; the jet pushes back along -tangent
     f_t = -ml * ddb1 - _RHO * dv / dt * v_exit
-    O[O_DV], O[O_VEXIT], O[O_HEAD], O[O_THETAS], O[O_V1], O[O_MASS] = dv, v_exit, head, theta_s1, v1, mass
-    O[O_COMX], O[O_COMY], O[O_COMZ] = S[L_COMX], S[L_COMY], S[L_COMZ]
-    O[O_FX], O[O_FY], O[O_FZ] = f_t * ct, -ml * ddby1, f_t * st
-    O[O_FIRST] = first
-    O[O_RECEIVED] = S[L_RECEIVED] - received0
-    O[O_SPILLED] = S[L_SPILLED] - spilled0
+    out[O_DV], out[O_VEXIT], out[O_HEAD], out[O_THETAS], out[O_V1], out[O_MASS] = dv, v_exit, head, theta_s1, v1, mass
+    out[O_COMX], out[O_COMY], out[O_COMZ] = S[L_COMX], S[L_COMY], S[L_COMZ]
+    out[O_FX], out[O_FY], out[O_FZ] = f_t * ct, -ml * ddby1, f_t * st
+    out[O_FIRST] = first
+    out[O_RECEIVED] = S[L_RECEIVED] - received0
+    out[O_SPILLED] = S[L_SPILLED] - spilled0
 
 
 def _retained_py(ret: np.ndarray, ret_step: float, total: float, theta: float) -> float:
@@ -832,7 +832,7 @@ def _release_py(S: np.ndarray, K: np.ndarray, P: np.ndarray, dv: float, dt: floa
 
 
 def _land_py(S: np.ndarray, K: np.ndarray, P: np.ndarray, t0: float, t1: float, impact: np.ndarray,
-             landed: np.ndarray, O: np.ndarray) -> None:
+             landed: np.ndarray, out: np.ndarray) -> None:
     """Land what reaches the receiver's surface (or the floor) within [t0, t1]."""
     _RHO = K[K_RHO]
     n = impact.shape[0]
@@ -861,8 +861,8 @@ def _land_py(S: np.ndarray, K: np.ndarray, P: np.ndarray, t0: float, t1: float, 
             if portion > P[q, 2]:
                 portion = P[q, 2]
             P[q, 2] -= portion
-        O[O_LANDX] = P[q, 5]
-        O[O_LANDY] = P[q, 6]
+        out[O_LANDX] = P[q, 5]
+        out[O_LANDY] = P[q, 6]
         if P[q, 7] == 0.0:
             S[L_SPILLED] += portion
             continue

@@ -609,13 +609,13 @@ class Liquid:
         if bufs is None:
             bufs = self._bufs[n] = (np.zeros(n), np.zeros(n), np.zeros(n))
         load, impact, landed = bufs
-        O = self._O
+        out = self._O
         received0 = S[kernels.L_RECEIVED]
         V, D, ret, weir, ext, CT = self._tables
         self._kernel(S, self._K, self._zh, P, V, D, ret, weir, ext, CT, float(dt), float(theta), float(theta_rate),
-                     lx, ly, lz, dx, dy, load, impact, landed, self._scratch, O)
+                     lx, ly, lz, dx, dy, load, impact, landed, self._scratch, out)
         (dv, v_exit, head, theta_s1, v1, mass, cx, cy, cz, fx, fy, fz, first, was_landed, land_x, land_y, d_rec,
-         d_spill) = O.tolist()
+         d_spill) = out.tolist()
         if was_landed:
             receiver_load = load.copy()
             impact_arr = impact.copy()

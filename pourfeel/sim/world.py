@@ -35,11 +35,11 @@ import numpy as np
 from pourfeel.config import Params, apply_overrides, load_toml, param
 from pourfeel.errors import ConfigError
 from pourfeel.robot.base import N_ELECTRODES, N_FINGERS, N_JOINTS, WRIST_JOINT, SensorSnapshot
+from pourfeel.sim import kernels
 from pourfeel.sim.arm import ArmPerturbation, PerturbationParams
 from pourfeel.sim.arms import ARM_NAMES, ArmChoiceParams, arm_spec, check_arm_name, joint_names_in
 from pourfeel.sim.biotac import BioTacPair, BioTacParams, ContactParams, FingertipGrasp
 from pourfeel.sim.container import Container, ContainerParams
-from pourfeel.sim import kernels
 from pourfeel.sim.ik import waypoints
 from pourfeel.sim.liquid import Liquid, LiquidParams, ReceiverGeometry
 from pourfeel.sim.scene import (

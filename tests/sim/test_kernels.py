@@ -21,7 +21,13 @@ import pytest
 
 from pourfeel.data.windows import RollingMean
 from pourfeel.sim import kernels
-from pourfeel.sim.biotac import ELECTRODE_NORMALS, ELECTRODE_SKIN_MM, BioTacPair, BioTacParams, FingertipGrasp
+from pourfeel.sim.biotac import (
+    ELECTRODE_NORMALS,
+    ELECTRODE_SKIN_MM,
+    BioTacPair,
+    BioTacParams,
+    FingertipGrasp,
+)
 from pourfeel.sim.sensors import JointTorqueSensors, TorqueSensorParams
 from pourfeel.sim.world import SimCell
 
