@@ -27,6 +27,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
@@ -34,6 +35,7 @@ import numpy as np
 from pourfeel.config import Params, apply_overrides, load_toml, param
 from pourfeel.errors import ConfigError
 from pourfeel.robot.base import N_ELECTRODES, N_FINGERS, N_JOINTS, WRIST_JOINT, SensorSnapshot
+from pourfeel.sim import kernels
 from pourfeel.sim.arm import ArmPerturbation, PerturbationParams
 from pourfeel.sim.arms import ARM_NAMES, ArmChoiceParams, arm_spec, check_arm_name, joint_names_in
 from pourfeel.sim.biotac import BioTacPair, BioTacParams, ContactParams, FingertipGrasp
@@ -256,7 +258,15 @@ class SimCell:
         self.dt = cfg.robot.control_period_s
         self.nsub = int(round(self.dt / cell.arm.timestep))
         m.opt.timestep = self.dt / self.nsub
-        self.data = mujoco.MjData(m)
+        self.data = d = mujoco.MjData(m)
+        # views of the model's and the data's arrays, made once (each attribute access of a
+        # MuJoCo struct builds a new numpy view: ~0.3 us, a dozen times per tick); the arrays
+        # themselves never move
+        self._mj_step = kernels.mj_step_address()
+        self._substep_kernel = kernels.kernel("substeps") if self._mj_step is not None else None
+        self._m_addr, self._d_addr = int(m._address), int(d._address)
+        self._v = _Views(d.ctrl, d.sensordata, d.qpos, d.qvel, d.site_xmat, d.site_xpos, d.xipos, d.xfrc_applied,
+                         m.body_mass, m.body_ipos, m.body_inertia)
 
         # model handles
         self._liquid_body = m.body("liquid").id
@@ -264,7 +274,7 @@ class SimCell:
         self._lip_site = m.site("lip").id
         self._grasp_site = m.site("grasp").id
         self._cup_body = m.body("cup").id
-        self._tau_adr = np.array([m.sensor(f"tau_{i}").adr[0] for i in range(1, 8)])
+        self._tau_adr = np.array([m.sensor(f"tau_{i}").adr[0] for i in range(1, 8)], dtype=np.int64)
         a0 = int(self._tau_adr[0])
         # a slice (a view) when the seven sensors are stored side by side, as the MJCF writes them
         self._tau_idx = slice(a0, a0 + N_JOINTS) if np.array_equal(self._tau_adr, np.arange(a0, a0 + N_JOINTS)) \
@@ -275,6 +285,7 @@ class SimCell:
 
         # the liquid and what it pours into
         self.container = _container(cfg.source_container)
+        self._inner_radius = self.container.params.inner_radius_m
         if not 0.0 <= source_ml <= m3_to_ml(self.container.total_volume):
             raise ConfigError(f"source_ml = {source_ml} is out of range; the source holds 0 .. "
                               f"{m3_to_ml(self.container.total_volume):.0f} ml")
@@ -294,14 +305,19 @@ class SimCell:
         # poses
         self.waypoints = waypoints(cell, self.location_xy, self.grasp_nominal, self._arm_key)
         self.q_upright = self.waypoints["pour"].copy()
+        self._q7_upright = float(self.q_upright[WRIST_JOINT])
         self.t = 0.0
         self.tick_count = 0
         self._omega_cmd = 0.0
         self._omega_lagged = 0.0
         self._omega = 0.0
         self._q7_target = self.q_upright[WRIST_JOINT]
-        self._com_hist: list = [None, None]
+        # the held mass's centre at the last two ticks and how many are known (for its acceleration)
+        self._com_hist = np.zeros(7)
         self._cup_mass = float(m.body_mass[m.body('cup').id])
+        self._held_ids = np.array([self._grasp_site, self._liquid_body, self._cup_body], dtype=np.int64)
+        self._loads = np.zeros(2 * kernels.LOAD_FIELDS)
+        self._held_split = kernels.kernel("held_wrench_split")
         self.info = TickInfo()
         n_ms = max(1, int(round(self.dt / 1e-3)))
         self._ms = np.arange(1, n_ms + 1) * (self.dt / n_ms)
@@ -391,29 +407,23 @@ class SimCell:
         dw = amax * dt
         w = min(max(w, self._omega - dw), self._omega + dw)
         self._omega = w
-        d = self.data
+        v = self._v
         # The wrist's position target moves every physics step (as the arm's 1 kHz joint loop
         # interpolates a velocity command); a target that jumped once per tick would make the
         # servo torque a sawtooth that the torque samples alias. The velocity feed-forward
         # cancels the servo damping's steady lag.
         # The velocity itself ramps across the tick, so the acceleration limit holds inside it.
-        m, sub, tadr, n = self.model, self._tau_sub, self._tau_idx, self.nsub
+        n = self.nsub
         w0 = self._omega_prev_tick
         self._omega_prev_tick = w
-        h = dt / n
+        sub = self._tau_sub
         sub[0] = sub[-1]
-        ctrl, sens, q7, kvkp, dw = d.ctrl, d.sensordata, self._q7_target, self._kv_over_kp, (w - w0) / n
-        for k in range(1, n + 1):
-            wk = w0 + dw * k
-            q7 += wk * h
-            ctrl[WRIST_JOINT] = q7 + kvkp * wk
-            mujoco.mj_step(m, d)
-            sub[k] = sens[tadr]
+        q7 = self._step_physics(w0, (w - w0) / n, dt / n, self._q7_target)
         self._q7_target = q7
         self.t += dt
         self.tick_count += 1
         # liquid: tilt from the container axis, lip from the true kinematics
-        xm = d.site_xmat[self._cup_site].tolist()
+        xm = v.site_xmat[self._cup_site].tolist()
         zc = (xm[2], xm[5], xm[8])
         cos_t = max(-1.0, min(1.0, zc[2]))
         theta = math.acos(cos_t)
@@ -422,8 +432,8 @@ class SimCell:
         px, py = xm[4], -xm[1]
         nx = math.hypot(px, py) or 1.0
         pour_dir = (px / nx, py / nx, 0.0)
-        dq7 = float(d.qvel[self._v7])
-        lip = d.site_xpos[self._lip_site]
+        dq7 = float(v.qvel[self._v7])
+        lip = v.site_xpos[self._lip_site]
         step = self.liquid.step(dt, theta, self._tilt_sign * dq7, lip, pour_dir, self.receiver)
         self._set_liquid_load(step)
         self._last_liquid = step
@@ -433,35 +443,53 @@ class SimCell:
             info.first_outflow = True
             self.onset_tilt_true = theta
 
+    def _step_physics(self, w0: float, dw: float, h: float, q7: float) -> float:
+        """The tick's physics steps from wrist target ``q7``: the velocity ramps by ``dw`` per
+        step of ``h`` seconds from ``w0``; the torque sensors' values after each step go to
+        ``_tau_sub[1:]``. Returns the wrist target after the tick."""
+        v, kvkp = self._v, self._kv_over_kp
+        kern = self._substep_kernel
+        if kern is not None:  # the loop compiled, calling MuJoCo's C mj_step directly
+            return kern(self._mj_step, self._m_addr, self._d_addr, v.ctrl, v.sensordata, self._tau_adr, self._tau_sub,
+                        WRIST_JOINT, w0, dw, h, q7, kvkp)
+        m, d, sub, tadr, ctrl, sens = self.model, self.data, self._tau_sub, self._tau_idx, v.ctrl, v.sensordata
+        mj_step = mujoco.mj_step
+        for k in range(1, self.nsub + 1):
+            wk = w0 + dw * k
+            q7 += wk * h
+            ctrl[WRIST_JOINT] = q7 + kvkp * wk
+            mj_step(m, d)
+            sub[k] = sens[tadr]
+        return q7
+
     def _set_liquid_load(self, step) -> None:
-        m = self.model
+        v = self._v
         b = self._liquid_body
         mass = max(step.source_mass_kg, 1e-6)
-        m.body_mass[b] = mass
-        m.body_ipos[b] = step.source_com_c
+        v.body_mass[b] = mass
+        v.body_ipos[b] = step.source_com_c
         # Rotational inertia of the water matters little for the joint torques (the wrist turns
         # slowly); a thin-disc estimate keeps it positive and cheap.
-        r = self.container.params.inner_radius_m
+        r = self._inner_radius
         i = 0.25 * mass * r * r
-        m.body_inertia[b] = (i, i, 2 * i)
+        v.body_inertia[b] = (i, i, 2 * i)
         # Forces the rigid-body water does not carry (slosh reaction, jet): applied at the cup.
-        R = self.data.site_xmat[self._cup_site].reshape(3, 3)
-        self.data.xfrc_applied[self._cup_body, :3] = R @ step.source_force_c
+        R = v.site_xmat[self._cup_site].reshape(3, 3)
+        v.xfrc_applied[self._cup_body, :3] = R @ step.source_force_c
 
     def _sense(self, discard: bool = False) -> SensorSnapshot | None:
-        d = self.data
+        v = self._v
         t0 = self.t - self.dt
         # 1 kHz true torques, linearly interpolated between the physics steps' values (2 ms
         # apart by default); each 1 ms sample then gets its own sensor error and noise.
-        tau_true = self._interp_w @ self._tau_sub
         tau_t = t0 + self._ms
-        q = d.qpos[self._qadr].copy()
-        dq = d.qvel[self._vadr].copy()
-        tau = self.torque_sensors.measure(tau_t, tau_true, q, dq)
+        q = v.qpos[self._qadr]
+        dq = v.qvel[self._vadr]
+        tau = self.torque_sensors.measure_interpolated(tau_t, self._interp_w, self._tau_sub, q, dq)
         step = self._last_liquid
         load = step.receiver_load_n
         n = load.shape[0]
-        ft_in_t = t0 + (self._ms if n == self._ms.shape[0] else np.arange(1, n + 1) * step.load_dt_s)
+        ft_in_t = tau_t if n == self._ms.shape[0] else t0 + np.arange(1, n + 1) * step.load_dt_s
         lxy = step.landing_xy_w
         if math.isnan(lxy[0]):
             off = (0.0, 0.0)
@@ -469,54 +497,26 @@ class SimCell:
             off = (float(lxy[0] - self.location_xy[0]), float(lxy[1] - self.location_xy[1]))
         ft_t, ft = self.ft.measure(ft_in_t, load, off)
         if self.tactile:
-            bt = self.biotac.sample(self.t, self._fingertip_loads())[None]
+            bt = self.biotac.sample_vector(self.t, self._fingertip_loads())[None]
             bt_t = np.array([self.t])
         else:
             bt, bt_t = _NO_BIOTAC, _NO_T
         if discard:
             return None
-        tilt = self._tilt_sign * (q[WRIST_JOINT] - self.q_upright[WRIST_JOINT])
+        tilt = self._tilt_sign * (float(q[WRIST_JOINT]) - self._q7_upright)
         snap = SensorSnapshot(t=self.t, q=q, dq=dq, tau=tau, tau_t=tau_t, ft=ft, ft_t=ft_t,
                               biotac=bt, biotac_t=bt_t, tilt=tilt)
         self._last_snapshot = snap
         return snap
 
-    def _fingertip_loads(self):
-        """Wrench the gripper applies to cup + water, in the grasp frame (quasi-static + slosh).
-
-        Plain float arithmetic: numpy's small-array overhead would dominate this 100 Hz path.
-        """
-        d = self.data
-        # .tolist() once per array: element access on numpy arrays would cost more than the math
-        Rg = d.site_xmat[self._grasp_site].tolist()
-        pgx, pgy, pgz = d.site_xpos[self._grasp_site].tolist()
-        b, cup = self._liquid_body, self._cup_body
-        m_l = float(self.model.body_mass[b])
-        m_c = self._cup_mass
-        mt = m_l + m_c
-        lx, ly, lz = d.xipos[b].tolist()
-        cx, cy, cz = d.xipos[cup].tolist()
-        # held mass at its combined centre of mass; the water's moves with the surface
-        com = ((lx * m_l + cx * m_c) / mt, (ly * m_l + cy * m_c) / mt, (lz * m_l + cz * m_c) / mt)
-        fx, fy, fz = 0.0, 0.0, mt * GRAVITY
-        h = self._com_hist
-        if h[1] is not None:
-            # inertial part from the centre of mass's acceleration (second difference of ticks)
-            k = mt / (self.dt * self.dt)
-            fx += k * (com[0] - 2 * h[1][0] + h[0][0])
-            fy += k * (com[1] - 2 * h[1][1] + h[0][1])
-            fz += k * (com[2] - 2 * h[1][2] + h[0][2])
-        h[0], h[1] = (h[1] if h[1] is not None else com), com
-        ax, ay, az = self.data.xfrc_applied[cup, :3].tolist()
-        fx, fy, fz = fx - ax, fy - ay, fz - az
-        rx, ry, rz = com[0] - pgx, com[1] - pgy, com[2] - pgz
-        tx, ty, tz = ry * fz - rz * fy, rz * fx - rx * fz, rx * fy - ry * fx
-        # world -> grasp frame: R^T v (site_xmat is row-major, columns are the frame axes)
-        f_g = (Rg[0] * fx + Rg[3] * fy + Rg[6] * fz, Rg[1] * fx + Rg[4] * fy + Rg[7] * fz,
-               Rg[2] * fx + Rg[5] * fy + Rg[8] * fz)
-        t_g = (Rg[0] * tx + Rg[3] * ty + Rg[6] * tz, Rg[1] * tx + Rg[4] * ty + Rg[7] * tz,
-               Rg[2] * tx + Rg[5] * ty + Rg[8] * tz)
-        return self.fingertips.loads(f_g, t_g)
+    def _fingertip_loads(self) -> np.ndarray:
+        """Wrench the gripper applies to cup + water, in the grasp frame (quasi-static + slosh),
+        split over the fingertips: the loads vector of :func:`pourfeel.sim.kernels.grasp_split`
+        (``biotac.loads_from_vector`` makes it a :class:`~pourfeel.sim.biotac.FingertipLoads`)."""
+        v = self._v
+        self._held_split(v.site_xmat, v.site_xpos, v.xipos, v.xfrc_applied, v.body_mass, self._held_ids,
+                         self._cup_mass, self.dt, GRAVITY, self._com_hist, self.fingertips.constants, self._loads)
+        return self._loads
 
     def tick(self) -> SensorSnapshot:
         """Advance one control period and return the sensor samples it produced."""
@@ -565,6 +565,22 @@ class SimCell:
     def tilt(self) -> float:
         """Wrist tilt from upright [rad] (commanded frame)."""
         return self._tilt_sign * (self.data.qpos[self._qadr[WRIST_JOINT]] - self.q_upright[WRIST_JOINT])
+
+
+class _Views(NamedTuple):
+    """The MuJoCo arrays a tick reads and writes (views made once)."""
+
+    ctrl: np.ndarray
+    sensordata: np.ndarray
+    qpos: np.ndarray
+    qvel: np.ndarray
+    site_xmat: np.ndarray
+    site_xpos: np.ndarray
+    xipos: np.ndarray
+    xfrc_applied: np.ndarray
+    body_mass: np.ndarray
+    body_ipos: np.ndarray
+    body_inertia: np.ndarray
 
 
 _NO_BIOTAC = np.zeros((0, N_FINGERS, N_ELECTRODES))

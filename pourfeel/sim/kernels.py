@@ -1,0 +1,1019 @@
+"""The simulator's per-tick arithmetic compiled with numba (MuJoCo stays the rigid-body engine).
+
+Each kernel replaces a run of small numpy calls on 7-, 19- or 38-vectors whose cost was
+Python's, not the arithmetic's (``benchmarks/bench_sim.py`` measures both):
+
+* :func:`substeps`: a control tick's physics steps (the wrist target's ramp, MuJoCo's C
+  ``mj_step`` called directly, the torque sensors' values after each step);
+* :func:`torque_block`: the seven joint torque sensors' 10 ms block (interpolation of the
+  physics steps' torques to 1 kHz, gain, ripple, friction, drift, noise);
+* :func:`plate_block`: the F/T plate's internal low-pass over one block and its 200 Hz output;
+* :func:`grasp_split` and :func:`held_wrench_split`: the wrench on the held cup and its split
+  over the two fingertips (plain float arithmetic, the same operations in the same order as
+  the Python it replaced: bit for bit);
+* :func:`electrodes`: the 38 BioTac electrodes of one 100 Hz sample (skin compression
+  (:func:`compression`), creep, saturation, counts);
+* :func:`window_push`, :func:`ring_push` and :func:`log_row`: the 100 Hz logger's window means
+  and its row.
+
+The sensor classes keep their state in preallocated arrays and pass them in; the kernels write
+into them. ``exp``/``tanh``/``sin`` come from the C library here and from numpy's own vector
+code before, and sums run in program order instead of BLAS's: readings agree with the numpy
+arithmetic to a few 1e-16 relative (``tests/sim/test_kernels.py`` states the tolerances).
+
+The machine code is kept in numba's on-disk cache (the equivalent of ``cache=True``, pinned to
+pourfeel's checked private folder, the one the training kernel uses:
+:func:`pourfeel.estimators.jit.usable_cache_dir`); where that folder is not safe the kernels are
+compiled in memory for the run, after one warning. Compilation happens on first use of each
+kernel, not at import; :func:`warmup_seconds` says what it cost in this process.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numba
+import numpy as np
+from llvmlite import ir
+from numba import types as nt
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+_f8, _i8, _i2 = nt.float64, nt.int64, nt.int16
+_A1 = _f8[::1]
+_A2 = _f8[:, ::1]
+
+
+
+
+@intrinsic
+def _fma(typingctx: Any, a: Any, b: Any, c: Any) -> Any:
+    """``a * b + c`` rounded once (a fused multiply-add)."""
+    sig = nt.float64(nt.float64, nt.float64, nt.float64)
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        d = ir.DoubleType()
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(d, [d, d, d]), "llvm.fma.f64")
+        return builder.call(fn, args)
+
+    return sig, codegen
+
+
+@intrinsic
+def _call_mj(typingctx: Any, fn: Any, model: Any, data: Any) -> Any:
+    """Call the C function at address ``fn`` as ``void fn(void *model, void *data)``."""
+    if not all(isinstance(x, nt.Integer) for x in (fn, model, data)):
+        return None
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        vp = ir.IntType(8).as_pointer()
+        f = builder.inttoptr(args[0], ir.FunctionType(ir.VoidType(), [vp, vp]).as_pointer())
+        builder.call(f, [builder.inttoptr(args[1], vp), builder.inttoptr(args[2], vp)])
+        return context.get_dummy_value()
+
+    return nt.void(fn, model, data), codegen
+
+
+# ------------------------------------------------------------------------------ MuJoCo sub-steps
+
+
+def _substeps(mj_step: int, model: int, data: int, ctrl: np.ndarray, sens: np.ndarray, tau_adr: np.ndarray,
+              sub: np.ndarray, wrist: int, w0: float, dw: float, h: float, q7: float, kvkp: float) -> float:
+    """The physics steps of one control tick (``SimCell._physics_tick``): the wrist's position
+    target ramps with the velocity ``w0 + dw k`` and leads by the servo damping's lag; after
+    each step the seven joint torque sensors go to row ``k`` of ``sub``. ``mj_step``: the
+    address of MuJoCo's C ``mj_step``; ``model``, ``data``: the structs' addresses. Returns the
+    wrist target after the tick.
+    """
+    n = sub.shape[0] - 1
+    for k in range(1, n + 1):
+        wk = w0 + dw * k
+        q7 += wk * h
+        ctrl[wrist] = q7 + kvkp * wk
+        _call_mj(mj_step, model, data)
+        for j in range(tau_adr.shape[0]):
+            sub[k, j] = sens[tau_adr[j]]
+    return q7
+
+
+_MJ_STEP: list[int | None] = []
+
+
+def mj_step_address() -> int | None:
+    """Address of the C ``mj_step`` of the MuJoCo library the ``mujoco`` package loaded, or None
+    where it cannot be found (the world then steps through the Python binding)."""
+    if not _MJ_STEP:
+        import ctypes
+        import glob
+        import os
+
+        import mujoco
+
+        addr = None
+        here = os.path.dirname(mujoco.__file__)
+        for path in sorted(glob.glob(os.path.join(here, "libmujoco.so*")) + glob.glob(os.path.join(here, "libmujoco*.dylib"))):
+            try:
+                addr = ctypes.cast(ctypes.CDLL(path).mj_step, ctypes.c_void_p).value
+                break
+            except (OSError, AttributeError):
+                continue
+        _MJ_STEP.append(addr)
+    return _MJ_STEP[0]
+
+
+# ------------------------------------------------------------------------ joint torque sensors
+
+
+def _torque_block(W: np.ndarray, T: np.ndarray, P: np.ndarray, kr: np.ndarray, q: np.ndarray,
+                  dq: np.ndarray, knots: np.ndarray, i: int, f: float, noise: np.ndarray, pos: int,
+                  out: np.ndarray) -> None:
+    """``out = (W @ T) * gain + ripple(q) + friction(dq) + drift + noise[pos:pos + n]``.
+
+    ``W`` (n, k) @ ``T`` (k, 7) is the block's true torque (the world's interpolation of its
+    physics steps; an identity ``W`` passes ``T`` through exactly). ``P`` (7, 9) per joint:
+    gain, the three ripple amplitudes and phases, Coulomb and viscous friction; ``kr`` (4,): the
+    three ripple harmonics and 1 / v_s. Drift: knots ``i``, ``i + 1`` at fraction ``f``.
+    """
+    n = out.shape[0]
+    k = W.shape[1]
+    for j in range(7):
+        qj = q[j]
+        dqj = dq[j]
+        r = (P[j, 1] * math.sin(kr[0] * qj + P[j, 4]) + P[j, 2] * math.sin(kr[1] * qj + P[j, 5])
+             + P[j, 3] * math.sin(kr[2] * qj + P[j, 6]))
+        r += P[j, 7] * math.tanh(dqj * kr[3]) + P[j, 8] * dqj
+        r += knots[i, j] + f * (knots[i + 1, j] - knots[i, j])
+        g = P[j, 0]
+        for s in range(n):
+            tt = 0.0
+            for c in range(k):
+                tt += W[s, c] * T[c, j]
+            out[s, j] = tt * g + r + noise[pos + s, j]
+
+
+# --------------------------------------------------------------------------------- F/T plate
+
+
+def _plate_block(G: np.ndarray, state: np.ndarray, scratch: np.ndarray, load: np.ndarray,
+                 oxy: np.ndarray, rows: np.ndarray, pos: int, t: np.ndarray, idx: np.ndarray,
+                 out: np.ndarray, out_t: np.ndarray, last: np.ndarray) -> None:
+    """One block of the plate's low-pass: ``G @ [state; inputs]`` (see ``LowPass.block_matrix``).
+
+    Channels Fz, Tx, Ty carry the load (``load``, ``load * y``, ``-load * x`` with the offset
+    ``oxy`` (1, 2) held for the block or (n, 2) per sample); ``state`` (s, 3) is advanced in
+    place. ``out`` (m, 6) = noise/drift rows ``rows[pos:pos + m]`` plus the signal; ``out_t`` the
+    output times ``t[idx]``; ``last`` (6,) the last output row (kept for ``tare``).
+    """
+    m = out.shape[0]
+    s = state.shape[0]
+    n = load.shape[0]
+    per = oxy.shape[0] > 1
+    for r in range(m + s):
+        # in column order with fused multiply-adds: what the x86-64 BLAS (OpenBLAS, FMA) does
+        # for this product, so the readings are bit for bit those of numpy's matrix product there
+        a0 = 0.0
+        a1 = 0.0
+        a2 = 0.0
+        for c in range(s):
+            g = G[r, c]
+            a0 = _fma(g, state[c, 0], a0)
+            a1 = _fma(g, state[c, 1], a1)
+            a2 = _fma(g, state[c, 2], a2)
+        for c in range(n):
+            g = G[r, s + c]
+            u = load[c]
+            o = c if per else 0
+            a0 = _fma(g, u, a0)
+            a1 = _fma(g, u * oxy[o, 1], a1)
+            a2 = _fma(g, u * -oxy[o, 0], a2)
+        if r < m:
+            out[r, 0] = rows[pos + r, 0]
+            out[r, 1] = rows[pos + r, 1]
+            out[r, 2] = rows[pos + r, 2] + a0
+            out[r, 3] = rows[pos + r, 3] + a1
+            out[r, 4] = rows[pos + r, 4] + a2
+            out[r, 5] = rows[pos + r, 5]
+            out_t[r] = t[idx[r]]
+        else:
+            scratch[r - m, 0] = a0
+            scratch[r - m, 1] = a1
+            scratch[r - m, 2] = a2
+    for c in range(s):
+        state[c, 0] = scratch[c, 0]
+        state[c, 1] = scratch[c, 1]
+        state[c, 2] = scratch[c, 2]
+    if m:
+        for c in range(6):
+            last[c] = out[m - 1, c]
+
+
+# ------------------------------------------------------------------------- fingertip contacts
+
+LOAD_FIELDS = 13
+"""Values per finger in a loads vector (see :func:`grasp_split`)."""
+
+
+def _grasp_split(fx: float, fy: float, fz: float, tx: float, ty: float, tz: float,
+                 C: np.ndarray, out: np.ndarray) -> None:
+    """Split a grasp-frame wrench over the two fingertips (``FingertipGrasp.loads``'s mechanics).
+
+    ``C`` (10,): squeeze G, 1 / (2 h), mu, the Hertz patch constant, then both contact points
+    (6, BioTac frames [m]). ``out`` (26,): per finger ``f`` at ``13 f``: normal, shear (x, y),
+    torsion, contact (3), patch radius, friction usage, slip (1.0 / 0.0), the finger's force on
+    the object (3).
+    """
+    g = C[0]
+    inv2h = C[1]
+    mu = C[2]
+    kp = C[3]
+    n1 = g + 0.5 * fx
+    n2 = g - 0.5 * fx
+    f1y = 0.5 * fy - tz * inv2h
+    f2y = 0.5 * fy + tz * inv2h
+    f1z = 0.5 * fz + ty * inv2h
+    f2z = 0.5 * fz - ty * inv2h
+    m = 0.5 * tx
+    for f in range(2):
+        b = LOAD_FIELDS * f
+        if f == 0:
+            n, sx, sy, tor = n1, -f1z, -f1y, m
+            out[b + 10], out[b + 11], out[b + 12] = n1, f1y, f1z
+        else:
+            n, sx, sy, tor = n2, -f2z, f2y, -m
+            out[b + 10], out[b + 11], out[b + 12] = -n2, f2y, f2z
+        out[b + 4] = C[4 + 3 * f]
+        out[b + 5] = C[5 + 3 * f]
+        out[b + 6] = C[6 + 3 * f]
+        if n <= 0.0:  # lost contact: this finger carries nothing
+            out[b] = 0.0
+            out[b + 1] = 0.0
+            out[b + 2] = 0.0
+            out[b + 3] = 0.0
+            out[b + 7] = 0.0
+            out[b + 8] = math.inf
+            out[b + 9] = 1.0
+            continue
+        a = (kp * n) ** (1.0 / 3.0)
+        usage = math.sqrt(sx * sx + sy * sy) / (mu * n) + abs(tor) / (0.1875 * math.pi * mu * n * a)
+        out[b] = n
+        out[b + 1] = sx
+        out[b + 2] = sy
+        out[b + 3] = tor
+        out[b + 7] = a
+        out[b + 8] = usage
+        out[b + 9] = 1.0 if usage > 1.0 else 0.0
+
+
+def _held_wrench_split(xmat: np.ndarray, xpos: np.ndarray, xipos: np.ndarray, xfrc: np.ndarray,
+                       body_mass: np.ndarray, ids: np.ndarray, m_c: float, dt: float, gravity: float,
+                       hist: np.ndarray, C: np.ndarray, out: np.ndarray) -> None:
+    """The wrench the gripper applies to cup + water (grasp frame), split over the fingertips.
+
+    Quasi-static weight of the held mass at its combined centre of mass, plus its inertia from
+    the second difference of that centre over the last ticks (``hist`` (7,): the two previous
+    centres and how many are known), minus the forces the world applies to the cup itself
+    (``xfrc``: slosh and jet). ``ids``: grasp site, liquid body, cup body. ``out`` as
+    :func:`grasp_split`.
+    """
+    gs = ids[0]
+    b = ids[1]
+    cup = ids[2]
+    m_l = body_mass[b]
+    mt = m_l + m_c
+    cx = (xipos[b, 0] * m_l + xipos[cup, 0] * m_c) / mt
+    cy = (xipos[b, 1] * m_l + xipos[cup, 1] * m_c) / mt
+    cz = (xipos[b, 2] * m_l + xipos[cup, 2] * m_c) / mt
+    fx = 0.0
+    fy = 0.0
+    fz = mt * gravity
+    if hist[6] >= 2.0:
+        k = mt / (dt * dt)
+        fx += k * (cx - 2 * hist[3] + hist[0])
+        fy += k * (cy - 2 * hist[4] + hist[1])
+        fz += k * (cz - 2 * hist[5] + hist[2])
+    if hist[6] >= 1.0:
+        hist[0], hist[1], hist[2] = hist[3], hist[4], hist[5]
+    else:
+        hist[0], hist[1], hist[2] = cx, cy, cz
+    hist[3], hist[4], hist[5] = cx, cy, cz
+    hist[6] = 2.0
+    fx, fy, fz = fx - xfrc[cup, 0], fy - xfrc[cup, 1], fz - xfrc[cup, 2]
+    rx, ry, rz = cx - xpos[gs, 0], cy - xpos[gs, 1], cz - xpos[gs, 2]
+    tx, ty, tz = ry * fz - rz * fy, rz * fx - rx * fz, rx * fy - ry * fx
+    R = xmat[gs]
+    _grasp_split_jit(R[0] * fx + R[3] * fy + R[6] * fz, R[1] * fx + R[4] * fy + R[7] * fz,
+                     R[2] * fx + R[5] * fy + R[8] * fz, R[0] * tx + R[3] * ty + R[6] * tz,
+                     R[1] * tx + R[4] * ty + R[7] * tz, R[2] * tx + R[5] * ty + R[8] * tz, C, out)
+
+
+# ---------------------------------------------------------------------------- BioTac electrodes
+
+
+def _compression(lv: np.ndarray, Q: np.ndarray, K: np.ndarray, u: np.ndarray) -> None:
+    """Skin compression over each electrode in units of the saturation depth, into ``u`` (2, 19).
+
+    ``lv``: loads vector of :func:`grasp_split`; ``Q`` (19, 6) per electrode: -2 p (its skin
+    point [mm], 3), |p|^2, normal (x, y); ``K`` (6+,): 1 / shear stiffness, max skin shift,
+    kernel^2, skew kernel^2, peak constant, skew per N.
+    """
+    inv_kt, max_shift, lam2, lamh2, amp, skew = K[0], K[1], K[2], K[3], K[4], K[5]
+    ne = Q.shape[0]
+    for f in range(2):
+        b = LOAD_FIELDS * f
+        n = lv[b]
+        if n <= 0.0:  # out of contact
+            for e in range(ne):
+                u[f, e] = 0.0
+            continue
+        sx = lv[b + 1]
+        sy = lv[b + 2]
+        # the skin (and the patch on it) slides with the shear over the fixed electrodes,
+        # linearly at first and at most max_skin_shift_mm (the skin is tethered)
+        shift = math.sqrt(sx * sx + sy * sy) * inv_kt
+        kk = (max_shift * math.tanh(shift / max_shift) / shift if shift > 1e-12 else 1.0) * inv_kt
+        px = lv[b + 4] * 1e3 + sx * kk
+        py = lv[b + 5] * 1e3 + sy * kk
+        pz = lv[b + 6] * 1e3
+        cc = px * px + py * py + pz * pz
+        ar = lv[b + 7] * 1e3
+        a2 = 0.2 * ar * ar  # variance of a Hertz pressure disc along one axis
+        s2 = lam2 + a2
+        s = -0.5 / s2
+        # peak N / k * lam^2 / s2: the compressed volume grows with N as the patch widens
+        g3 = s * cc + math.log(n * amp / s2)
+        sh = -0.5 / (lamh2 + a2)
+        gx, gy, gz = s * px, s * py, s * pz
+        hx, hy, hz, h3 = sh * px, sh * py, sh * pz, sh * cc
+        wx, wy = skew * sx, skew * sy
+        for e in range(ne):
+            eg = math.exp(gx * Q[e, 0] + gy * Q[e, 1] + gz * Q[e, 2] + g3 + s * Q[e, 3])
+            es = math.exp(hx * Q[e, 0] + hy * Q[e, 1] + hz * Q[e, 2] + h3 + sh * Q[e, 3])
+            u[f, e] = es * (wx * Q[e, 4] + wy * Q[e, 5]) + eg
+
+
+def _electrodes(lv: np.ndarray, contact: bool, t: float, rows: np.ndarray, pos: int,
+                drift: np.ndarray, gk: np.ndarray, Q: np.ndarray, K: np.ndarray, u: np.ndarray,
+                slow: np.ndarray, st: np.ndarray, out: np.ndarray) -> None:
+    """One 100 Hz reading of both BioTacs (``BioTacPair.sample``'s model), into ``out`` (2, 19).
+
+    ``rows[pos]``: the sample's baseline + noise row, ``drift``: the drift now (2, 19); ``gk``: the
+    per-electrode full scale; ``lv``, ``Q``, ``K[:6]`` as :func:`compression` (``lv`` ignored
+    without ``contact``), ``K[6:8]``: creep fraction and time; ``u`` (2, 19) scratch. Creep
+    state: ``slow`` (2, 19) and ``st`` (2,) = (time of the last sample, slow state valid).
+    """
+    ne = Q.shape[0]
+    if not contact:
+        st[1] = 0.0
+        for f in range(2):
+            for e in range(ne):
+                x = rows[pos, f, e] + drift[f, e]
+                out[f, e] = np.int16(min(max(x, 0.0), 4095.0))
+        return
+    _compression_jit(lv, Q, K, u)
+    c = K[6]
+    # standard linear solid: (1 - c) follows the load at once, c relaxes toward it (exact
+    # first-order step between samples); started at the first contact as if held long
+    a = 1.0 - math.exp(-max(t - st[0], 0.0) / K[7]) if (c > 0.0 and st[1] != 0.0) else 0.0
+    for f in range(2):
+        for e in range(ne):
+            v = u[f, e]
+            if c > 0.0:
+                if st[1] == 0.0:
+                    slow[f, e] = v
+                else:
+                    slow[f, e] += a * (v - slow[f, e])
+                v = v * (1.0 - c) + c * slow[f, e]
+            x = rows[pos, f, e] + drift[f, e] - math.tanh(v) * gk[f, e]
+            out[f, e] = np.int16(min(max(x, 0.0), 4095.0))
+    if c > 0.0:
+        st[0] = t
+        st[1] = 1.0
+
+
+# ------------------------------------------------------------------------------ logger windows
+
+
+def _window_push(block: np.ndarray, bsums: np.ndarray, buf: np.ndarray, total: np.ndarray, st: np.ndarray,
+                 mean: np.ndarray) -> None:
+    """One block into a rolling window kept as per-block sums (``RollingMean``'s block mode).
+
+    ``block`` (n, d) with n the window's block size; ``bsums`` (k, d) the sums of the last k
+    blocks, ``buf`` (k n, d) their samples, ``total`` (d,) the running sum; ``st`` (3,): next
+    block slot, blocks held, pushes since the sum was last recomputed exactly. ``mean`` (d,)
+    receives the window mean. The arithmetic is numpy's of the same steps (rows summed in order).
+    """
+    n = block.shape[0]
+    d = block.shape[1]
+    k = bsums.shape[0]
+    p = st[0]
+    full = st[1] == k
+    start = p * n
+    for j in range(d):
+        new = 0.0
+        for i in range(n):
+            x = block[i, j]
+            new += x
+            buf[start + i, j] = x
+        if full:
+            total[j] += new - bsums[p, j]
+        else:
+            total[j] += new
+        bsums[p, j] = new
+    if not full:
+        st[1] += 1
+    st[0] = (p + 1) % k
+    # a running sum accumulates rounding error; recompute it exactly now and then
+    st[2] += 1
+    if st[2] >= 100 * k:
+        for j in range(d):
+            acc = 0.0
+            for b in range(st[1]):
+                acc += bsums[b, j]
+            total[j] = acc
+        st[2] = 0
+    count = st[1] * n
+    for j in range(d):
+        mean[j] = total[j] / count
+
+
+def _ring_push(block: np.ndarray, buf: np.ndarray, total: np.ndarray, st: np.ndarray, mean: np.ndarray) -> None:
+    """Samples into a rolling window kept as a ring (``RollingMean``'s general path), then its
+    sum afresh and its mean.
+
+    ``block`` (n, d); ``buf`` (L, d) the ring; ``st[3]``, ``st[4]``: the next write position
+    and the samples held. The sum runs over the ring's rows in order, as numpy's axis-0 sum.
+    """
+    n = block.shape[0]
+    L = buf.shape[0]
+    d = buf.shape[1]
+    if n >= L:
+        for i in range(L):
+            for j in range(d):
+                buf[i, j] = block[n - L + i, j]
+        pos = 0
+        count = L
+    else:
+        pos = st[3]
+        for i in range(n):
+            r = pos + i
+            if r >= L:
+                r -= L
+            for j in range(d):
+                buf[r, j] = block[i, j]
+        pos = (pos + n) % L
+        count = st[4] + n
+        if count > L:
+            count = L
+    st[3] = pos
+    st[4] = count
+    for j in range(d):
+        acc = buf[0, j]
+        for r in range(1, count):
+            acc += buf[r, j]
+        total[j] = acc
+        mean[j] = acc / count
+
+
+def _log_row(row: np.ndarray, cols: np.ndarray, t: float, q: np.ndarray, dq: np.ndarray, tau: np.ndarray,
+             wrench: np.ndarray, ee0: np.ndarray, bt: np.ndarray, bt0: np.ndarray, wrist: int,
+             scal: np.ndarray) -> None:
+    """One logged row (``PourLogger.tick``): ``cols`` (13,) the first column of t, q, dq, tau,
+    the EE wrench, the BioTacs, then wrist position and velocity, and the columns of the 8
+    values in ``scal`` (tilt, Fz, lip height, true poured, state, feedback, reference, command)."""
+    row[cols[0]] = t
+    for j in range(q.shape[0]):
+        row[cols[1] + j] = q[j]
+        row[cols[2] + j] = dq[j]
+        row[cols[3] + j] = tau[j]
+    for j in range(6):
+        row[cols[4] + j] = wrench[j] - ee0[j]
+    for j in range(bt.shape[0]):
+        row[cols[5] + j] = bt[j] - bt0[j]
+    row[cols[6]] = q[wrist]
+    row[cols[7]] = dq[wrist]
+    for j in range(8):
+        row[cols[8 + j]] = scal[j]
+
+
+# ------------------------------------------------------------------------------------ the liquid
+
+# Liquid state S (float64): indices
+L_T, L_THETA, L_V, L_BETA, L_DBETA, L_BETAY, L_DBETAY, L_THETAS, L_HEAD, L_AREA = range(10)
+L_COMX, L_COMY, L_COMZ, L_VPAR, L_VPERP, L_RECEIVED, L_SPILLED, L_LASTLAND, L_HASPOSE = range(10, 19)
+L_POSE = 19  # 6 values: lip x, y, sin, cos of the tilt, pour direction x, y
+L_HASLIP, L_LIP = 25, 26  # 3 values
+L_FIRST_T, L_ONSET, L_NPARCELS = 29, 30, 31
+L_STATE = 32
+"""Length of the liquid's state vector."""
+# Liquid constants K: indices
+(K_C, K_ZETA, K_HW, K_EXIT, K_R, K_H, K_ZHDV, K_DAMPED, K_RRAD, K_RCX, K_RCY, K_RBOT, K_RTOP, K_RCAP,
+ K_RPIRR, K_RHO, K_G, K_XI, K_EMPTY, K_MAXSPEED2, K_MINAREA) = range(21)
+"""... receiver radius, centre x, y, bottom, rim height (NaN: none), capacity (NaN: none), pi r r;
+water density, gravity, the slosh mode's root, the empty volume, the largest squared speed of
+a motion, the smallest surface area (the liquid module's constants)."""
+K_SIZE = 21
+# Step outputs O: indices
+(O_DV, O_VEXIT, O_HEAD, O_THETAS, O_V1, O_MASS, O_COMX, O_COMY, O_COMZ, O_FX, O_FY, O_FZ, O_FIRST, O_LANDED,
+ O_LANDX, O_LANDY, O_RECEIVED, O_SPILLED) = range(18)
+O_SIZE = 18
+
+def _bisect_right(row: np.ndarray, x: float) -> int:
+    lo = 0
+    hi = row.shape[0]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if x < row[mid]:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+def _lookup_row(V: np.ndarray, D: np.ndarray, i: int, volume: float, out: np.ndarray, o: int) -> None:
+    top = V.shape[1] - 2
+    row = V[i]
+    j = _bisect_right_jit(row, volume) - 1
+    j = 0 if j < 0 else (top if j > top else j)
+    v0 = row[j]
+    dv = row[j + 1] - v0
+    f = (volume - v0) / dv if dv > 0.0 else 0.0
+    for c in range(4):
+        e0 = D[i, j, c]
+        out[o + c] = e0 + f * (D[i, j + 1, c] - e0)
+
+
+def _lookup(V: np.ndarray, D: np.ndarray, row_step: float, volume: float, theta: float,
+            scratch: np.ndarray) -> tuple[float, float, float, float]:
+    """``Container.lookup``: (head, surface area, com x, com z) of ``volume`` at surface tilt ``theta``."""
+    if theta <= 0.0:
+        theta = 0.0
+    elif theta >= math.pi:
+        theta = math.pi
+    x = theta / row_step
+    i = int(x)
+    if i >= V.shape[0] - 1:
+        i = V.shape[0] - 2
+    w = x - i
+    _lookup_row_jit(V, D, i, volume, scratch, 0)
+    _lookup_row_jit(V, D, i + 1, volume, scratch, 4)
+    a = scratch
+    return (a[0] + w * (a[4] - a[0]), a[1] + w * (a[5] - a[1]), a[2] + w * (a[6] - a[2]),
+            a[3] + w * (a[7] - a[3]))
+
+
+def _liquid_step(S: np.ndarray, K: np.ndarray, zh_tab: np.ndarray, P: np.ndarray, V: np.ndarray, D: np.ndarray,
+                 ret: np.ndarray, weir: np.ndarray, ext: np.ndarray, CT: np.ndarray, dt: float, theta: float,
+                 theta_rate: float, lx: float, ly: float, lz: float, dx: float, dy: float, load: np.ndarray,
+                 impact: np.ndarray, landed: np.ndarray, scratch: np.ndarray, out: np.ndarray) -> None:
+    """``Liquid.step`` (see :mod:`pourfeel.sim.liquid`): the same operations in the same order.
+
+    ``S`` the state (``L_*``), ``K`` the constants (``K_*``), ``zh_tab`` the hinge height per
+    volume step, ``P`` (capacity, 8) the parcels in flight (``S[L_NPARCELS]`` of them; the caller
+    keeps one row free), ``V`` ... ``CT`` the container's :meth:`kernel_tables`. ``load``,
+    ``impact``, ``landed`` (n,): the tick's receiver load samples (written when something
+    landed, ``out[O_LANDED]``). ``out`` receives the step's results (``O_*``).
+    """
+    total, ret_step, row_step, ext_dt, ext_dv, _rim, weir_top = CT[0], CT[1], CT[2], CT[3], CT[4], CT[5], CT[6]
+    _RHO, _G, _XI_1, _EMPTY, _MAX_SPEED2, _MIN_AREA = K[K_RHO], K[K_G], K[K_XI], K[K_EMPTY], K[K_MAXSPEED2], K[K_MINAREA]
+    t0 = S[L_T]
+    t1 = t0 + dt
+    theta0 = S[L_THETA]
+    v0 = S[L_V]
+    st = math.sin(theta)
+    ct = math.cos(theta)
+
+    # -- slosh: hinge motion -> impulses, then the exact damped response over the tick
+    x = v0 / K[K_ZHDV]
+    j = int(x)
+    top = zh_tab.shape[0] - 1
+    zh = zh_tab[top] if j >= top else zh_tab[j] + (x - j) * (zh_tab[j + 1] - zh_tab[j])
+    ax = -K[K_R]
+    az = zh - K[K_H]
+    if S[L_HASPOSE] == 0.0:
+        v_par = 0.0
+        v_perp = 0.0
+    else:
+        plx, ply, pst, pct, pdx, pdy = (S[L_POSE], S[L_POSE + 1], S[L_POSE + 2], S[L_POSE + 3], S[L_POSE + 4],
+                                        S[L_POSE + 5])
+        horiz = ax * ct + az * st
+        ph = ax * pct + az * pst
+        vx = (lx + horiz * dx - plx - ph * pdx) / dt
+        vy = (ly + horiz * dy - ply - ph * pdy) / dt
+        if vx * vx + vy * vy <= _MAX_SPEED2:
+            v_par = vx * dx + vy * dy
+            v_perp = vy * dx - vx * dy
+        else:  # a kinematic jump of the arm, not a motion: no impulse
+            v_par = S[L_VPAR]
+            v_perp = S[L_VPERP]
+    S[L_HASPOSE] = 1.0
+    S[L_POSE], S[L_POSE + 1], S[L_POSE + 2], S[L_POSE + 3], S[L_POSE + 4], S[L_POSE + 5] = lx, ly, st, ct, dx, dy
+
+    beta0 = S[L_BETA]
+    area0 = S[L_AREA]
+    if v0 > _EMPTY:
+        th_s = S[L_THETAS]
+        tha = -th_s if th_s < 0.0 else th_s
+        # Container.surface_extent_fast
+        if tha >= math.pi:
+            tha = math.pi
+        xe = tha / ext_dt
+        ie = int(xe)
+        if ie >= ext.shape[0] - 1:
+            ie = ext.shape[0] - 2
+        we = xe - ie
+        ye = v0 / ext_dv
+        if ye <= 0.0:
+            ye = 0.0
+        je = int(ye)
+        if je >= ext.shape[1] - 1:
+            je = ext.shape[1] - 2
+        fe = ye - je
+        ea = ext[ie, je] + fe * (ext[ie, je + 1] - ext[ie, je])
+        eb = ext[ie + 1, je] + fe * (ext[ie + 1, je + 1] - ext[ie + 1, je])
+        extent = ea + we * (eb - ea)
+        k = 2.0 * _XI_1 / (extent if extent > 1e-4 else 1e-4)
+        kh = k * v0 / (area0 if area0 > _MIN_AREA else _MIN_AREA)
+        th_kh = math.tanh(kh if kh < 40.0 else 40.0)
+        w2 = _G * k * th_kh
+        w = math.sqrt(w2)
+        frac = 2.0 * th_kh / ((_XI_1 * _XI_1 - 1.0) * kh)
+        length = 1.0 / (k * th_kh)
+        zw = K[K_ZETA] * w
+        db = S[L_DBETA] - (v_par - S[L_VPAR]) * k * th_kh
+        dby = S[L_DBETAY] - (v_perp - S[L_VPERP]) * k * th_kh
+        force = -2.0 * zw * theta_rate
+        beq = force / w2
+        wd = w * K[K_DAMPED]
+        e = math.exp(-zw * dt)
+        ph = wd * dt
+        cd = math.cos(ph)
+        sd = math.sin(ph) / wd
+        b = beta0 - beq
+        by = S[L_BETAY]
+        beta1 = e * (b * cd + (db + zw * b) * sd) + beq
+        db1 = e * (db * cd - (w2 * b + zw * db) * sd)
+        by1 = e * (by * cd + (dby + zw * by) * sd)
+        dby1 = e * (dby * cd - (w2 * by + zw * dby) * sd)
+        ddb1 = force - 2.0 * zw * db1 - w2 * beta1
+        ddby1 = -2.0 * zw * dby1 - w2 * by1
+    else:
+        frac = 0.0
+        length = 0.0
+        beta1 = db1 = by1 = dby1 = ddb1 = ddby1 = 0.0
+    S[L_VPAR] = v_par
+    S[L_VPERP] = v_perp
+
+    # -- outflow over the lip, at mid-tick (midpoint in tilt and in volume)
+    theta_s_mid = 0.5 * (theta0 + theta + beta0 + beta1)
+    dv = 0.0
+    v_exit = 0.0
+    if theta_s_mid > 0.0 and v0 > 0.0:
+        ts0 = S[L_THETAS]
+        if ts0 > 0.0 and area0 > _MIN_AREA:
+            area = area0
+            # Container.retained_volume_fast at ts0 and at theta_s_mid
+            r_a = _retained(ret, ret_step, total, ts0)
+            r_b = _retained(ret, ret_step, total, theta_s_mid)
+            eta = S[L_HEAD] + (r_a - r_b) / area
+        else:
+            eta, area, _cx, _cz = _lookup_jit(V, D, row_step, v0, theta_s_mid, scratch)
+            if area < _MIN_AREA:
+                area = _MIN_AREA
+        he = eta - K[K_HW]
+        if he > 0.0:
+            c = K[K_C]
+            he_mid = he - 0.5 * c * _weir_flow(weir, weir_top, he, theta_s_mid) * dt / area
+            if he_mid > 0.0:
+                dv = c * _weir_flow(weir, weir_top, he_mid, theta_s_mid) * dt
+                cap = he * area
+                if dv > cap:
+                    dv = cap
+                if dv > v0:
+                    dv = v0
+                v_exit = K[K_EXIT] * math.sqrt(2.0 * _G * he_mid)
+
+    first = 0.0
+    if dv > 0.0:
+        v1 = v0 - dv if dv < v0 else 0.0
+        S[L_V] = v1
+        if math.isnan(S[L_FIRST_T]):
+            S[L_FIRST_T] = t0
+            S[L_ONSET] = 0.5 * (theta0 + theta)
+            first = 1.0
+        _release(S, K, P, dv, dt, t0, t1, lx, ly, lz, dx, dy, v_exit)
+    else:
+        v1 = v0
+    S[L_HASLIP] = 1.0
+    S[L_LIP], S[L_LIP + 1], S[L_LIP + 2] = lx, ly, lz
+
+    # -- landings and the receiver load within the tick
+    received0 = S[L_RECEIVED]
+    spilled0 = S[L_SPILLED]
+    n = load.shape[0]
+    out[O_LANDED] = 0.0
+    out[O_LANDX] = math.nan
+    out[O_LANDY] = math.nan
+    if S[L_NPARCELS] > 0.0 and P[0, 0] < t1:
+        _land(S, K, P, t0, t1, impact, landed, out)
+        wg = _RHO * _G
+        acc = received0
+        for i in range(n):
+            dvj = landed[i]
+            load[i] = wg * (acc + 0.5 * dvj) + impact[i]
+            acc += dvj
+        out[O_LANDED] = 1.0
+
+    # -- the liquid body at the end of the tick
+    theta_s1 = theta + beta1
+    if v1 > _EMPTY:
+        if theta_s1 >= 0.0:
+            head, area, cx, cz = _lookup_jit(V, D, row_step, v1, theta_s1, scratch)
+        else:
+            head, area, cx, cz = _lookup_jit(V, D, row_step, v1, -theta_s1, scratch)
+            cx = -cx
+    else:
+        head, area, cx, cz = -K[K_H], area0, 0.0, 0.0
+    S[L_HEAD] = head
+    S[L_AREA] = area
+    S[L_COMX] = cx
+    S[L_COMY] = frac * length * by1
+    S[L_COMZ] = cz
+    S[L_THETAS] = theta_s1
+    S[L_THETA] = theta
+    S[L_T] = t1
+    S[L_BETA], S[L_DBETA], S[L_BETAY], S[L_DBETAY] = beta1, db1, by1, dby1
+
+    mass = _RHO * v1
+    ml = mass * frac * length
+    # a rigid body at the COM misses the sloshing mass's own acceleration along the surface
+    # tangent (cos theta, 0, sin theta) and across it; the jet pushes back along -tangent
+    f_t = -ml * ddb1 - _RHO * dv / dt * v_exit
+    out[O_DV], out[O_VEXIT], out[O_HEAD], out[O_THETAS], out[O_V1], out[O_MASS] = dv, v_exit, head, theta_s1, v1, mass
+    out[O_COMX], out[O_COMY], out[O_COMZ] = S[L_COMX], S[L_COMY], S[L_COMZ]
+    out[O_FX], out[O_FY], out[O_FZ] = f_t * ct, -ml * ddby1, f_t * st
+    out[O_FIRST] = first
+    out[O_RECEIVED] = S[L_RECEIVED] - received0
+    out[O_SPILLED] = S[L_SPILLED] - spilled0
+
+
+def _retained_py(ret: np.ndarray, ret_step: float, total: float, theta: float) -> float:
+    if theta <= 0.0:
+        return total
+    x = theta / ret_step
+    i = int(x)
+    if i >= ret.shape[0] - 1:
+        return ret[ret.shape[0] - 1]
+    f = x - i
+    return ret[i] + f * (ret[i + 1] - ret[i])
+
+
+def _weir_flow_py(weir: np.ndarray, weir_top: float, head: float, theta: float) -> float:
+    if head <= 0.0:
+        return 0.0
+    s = math.sin(theta)
+    if s < 1e-6:
+        s = 1e-6
+    hp = head / s
+    nw = weir.shape[0] - 1
+    if hp >= weir_top:
+        g = weir[nw] * (weir_top / hp) ** 1.5
+    else:
+        x = math.sqrt(hp / weir_top) * nw
+        i = int(x)
+        g = weir[i] + (x - i) * (weir[i + 1] - weir[i]) if i < nw else weir[nw]
+    return head * head / math.sqrt(s) * g
+
+
+def _release_py(S: np.ndarray, K: np.ndarray, P: np.ndarray, dv: float, dt: float, t0: float, t1: float,
+                lx: float, ly: float, lz: float, dx: float, dy: float, v_exit: float) -> None:
+    """Turn this tick's outflow into a parcel and find where and when it lands."""
+    _G, _MAX_SPEED2 = K[K_G], K[K_MAXSPEED2]
+    px, py, pz = lx, ly, lz
+    vlx = vly = vlz = 0.0
+    if S[L_HASLIP] != 0.0:
+        p0, p1, p2 = S[L_LIP], S[L_LIP + 1], S[L_LIP + 2]
+        vlx, vly, vlz = (lx - p0) / dt, (ly - p1) / dt, (lz - p2) / dt
+        if vlx * vlx + vly * vly + vlz * vlz <= _MAX_SPEED2:
+            px, py, pz = 0.5 * (lx + p0), 0.5 * (ly + p1), 0.5 * (lz + p2)
+        else:
+            vlx = vly = vlz = 0.0
+    vx, vy, vz = v_exit * dx + vlx, v_exit * dy + vly, vlz
+    radius = K[K_RRAD]
+    cxr, cyr = K[K_RCX], K[K_RCY]
+    surf = K[K_RBOT] + S[L_RECEIVED] / K[K_RPIRR]
+    drop = pz - surf
+    if drop > 0.0:
+        vimp = math.sqrt(vz * vz + 2.0 * _G * drop)
+        tf = (vz + vimp) / _G
+    else:
+        vimp, tf = abs(vz), 0.0
+    xl, yl = px + vx * tf, py + vy * tf
+    r2 = radius * radius
+    inside = (xl - cxr) ** 2 + (yl - cyr) ** 2 <= r2
+    rtop = K[K_RTOP]
+    if inside and not math.isnan(rtop):
+        # the stream must also pass through the opening at the rim
+        rim = K[K_RBOT] + rtop
+        if pz > rim:
+            tr = (vz + math.sqrt(vz * vz + 2.0 * _G * (pz - rim))) / _G
+            inside = (px + vx * tr - cxr) ** 2 + (py + vy * tr - cyr) ** 2 <= r2
+    start = t0 + tf
+    if start < S[L_LASTLAND]:
+        start = S[L_LASTLAND]  # keep parcels ordered by landing start
+    S[L_LASTLAND] = start
+    k = int(S[L_NPARCELS])
+    P[k, 0], P[k, 1], P[k, 2], P[k, 3] = start, start + (t1 - t0), dv, dv
+    P[k, 4], P[k, 5], P[k, 6], P[k, 7] = vimp, xl, yl, 1.0 if inside else 0.0
+    S[L_NPARCELS] = k + 1
+
+
+def _land_py(S: np.ndarray, K: np.ndarray, P: np.ndarray, t0: float, t1: float, impact: np.ndarray,
+             landed: np.ndarray, out: np.ndarray) -> None:
+    """Land what reaches the receiver's surface (or the floor) within [t0, t1]."""
+    _RHO = K[K_RHO]
+    n = impact.shape[0]
+    for j in range(n):
+        impact[j] = 0.0
+        landed[j] = 0.0
+    delta = (t1 - t0) / n
+    cap = K[K_RCAP]
+    has_cap = not math.isnan(cap)
+    done = 0
+    npar = int(S[L_NPARCELS])
+    for q in range(npar):
+        a = P[q, 0]
+        if a >= t1:
+            break
+        b = P[q, 1]
+        lo = a if a > t0 else t0
+        if b <= t1:
+            portion = P[q, 2]
+            P[q, 2] = 0.0
+            done += 1
+            hi = b
+        else:
+            hi = t1
+            portion = P[q, 3] * (hi - lo) / (b - a)
+            if portion > P[q, 2]:
+                portion = P[q, 2]
+            P[q, 2] -= portion
+        out[O_LANDX] = P[q, 5]
+        out[O_LANDY] = P[q, 6]
+        if P[q, 7] == 0.0:
+            S[L_SPILLED] += portion
+            continue
+        inside = portion
+        if has_cap and S[L_RECEIVED] + portion > cap:
+            inside = max(cap - S[L_RECEIVED], 0.0)
+            S[L_SPILLED] += portion - inside
+        S[L_RECEIVED] += inside
+        if inside <= 0.0 or hi <= lo:
+            continue
+        # spread over the load samples: uniform rate between lo and hi
+        rate = inside / (hi - lo)
+        flux = _RHO * P[q, 4] * rate / delta  # impact force while landing [N], per unit overlap
+        x0 = (lo - t0) / delta
+        x1 = (hi - t0) / delta
+        j0 = int(x0)
+        j1 = int(x1)
+        if j1 >= n:
+            j1 = n - 1
+        if j0 >= j1:
+            ov = hi - lo
+            landed[j0] += rate * ov
+            impact[j0] += flux * ov
+            continue
+        ov = (j0 + 1 - x0) * delta
+        landed[j0] += rate * ov
+        impact[j0] += flux * ov
+        full_v = rate * delta
+        full_f = flux * delta
+        for j in range(j0 + 1, j1):
+            landed[j] += full_v
+            impact[j] += full_f
+        ov = (x1 - j1) * delta
+        landed[j1] += rate * ov
+        impact[j1] += flux * ov
+    if done:  # drop the parcels that have landed completely, keeping the order
+        w = 0
+        for q in range(npar):
+            if P[q, 2] > 0.0 or P[q, 0] >= t1:
+                if w != q:
+                    for c in range(8):
+                        P[w, c] = P[q, c]
+                w += 1
+        S[L_NPARCELS] = w
+
+
+# -------------------------------------------------------------------------------- compilation
+
+_A3 = _f8[:, :, ::1]
+_SIGS: dict[str, tuple[Callable, tuple]] = {
+    "liquid_step": (_liquid_step, (nt.void(_A1, _A1, _A1, _A2, _A2, _A3, _A1, _A1, _A2, _A1, _f8, _f8, _f8, _f8, _f8,
+                                           _f8, _f8, _f8, _A1, _A1, _A1, _A1, _A1),)),
+    "substeps": (_substeps, (_f8(_i8, _i8, _i8, _A1, _A1, _i8[::1], _A2, _i8, _f8, _f8, _f8, _f8, _f8),)),
+    "torque_block": (_torque_block, (nt.void(_A2, _A2, _A2, _A1, _A1, _A1, _A2, _i8, _f8, _A2, _i8,
+                                             _A2),)),
+    "plate_block": (_plate_block, (nt.void(_A2, _A2, _A2, _A1, _A2, _A2, _i8, _A1, _i8[::1], _A2, _A1,
+                                           _A1),)),
+    "held_wrench_split": (_held_wrench_split, (nt.void(_A2, _A2, _A2, _A2, _A1, _i8[::1], _f8, _f8, _f8, _A1,
+                                                       _A1, _A1),)),
+    "grasp_split": (_grasp_split, (nt.void(_f8, _f8, _f8, _f8, _f8, _f8, _A1, _A1),)),
+    "window_push": (_window_push, (nt.void(_A2, _A2, _A2, _A1, _i8[::1], _A1),
+                                   nt.void(_i2[:, ::1], _A2, _A2, _A1, _i8[::1], _A1))),
+    "ring_push": (_ring_push, (nt.void(_A2, _A2, _A1, _i8[::1], _A1), nt.void(_i2[:, ::1], _A2, _A1, _i8[::1], _A1))),
+    "log_row": (_log_row, (nt.void(_A1, _i8[::1], _f8, _A1, _A1, _A1, _A1, _A1, _A1, _A1, _i8, _A1),)),
+    "compression": (_compression, (nt.void(_A1, _A2, _A1, _A2),)),
+    "electrodes": (_electrodes, (nt.void(_A1, nt.boolean, _f8, _A3, _i8, _A2, _A2, _A2, _A1, _A2, _A2, _A1,
+                                         _i2[:, ::1]),)),
+}
+
+_grasp_split_jit = numba.njit(cache=False, error_model="numpy")(_grasp_split)
+"""The split as called from inside :func:`held_wrench_split` (compiled into it)."""
+_compression_jit = numba.njit(cache=False, error_model="numpy")(_compression)
+"""The compression as called from inside :func:`electrodes` (compiled into it)."""
+_bisect_right_jit = numba.njit(cache=False)(_bisect_right)
+_lookup_row_jit = numba.njit(cache=False)(_lookup_row)
+_lookup_jit = numba.njit(cache=False)(_lookup)
+_retained = numba.njit(cache=False)(_retained_py)
+_weir_flow = numba.njit(cache=False)(_weir_flow_py)
+_release = numba.njit(cache=False)(_release_py)
+_land = numba.njit(cache=False)(_land_py)
+"""Pieces of :func:`liquid_step` (compiled into it)."""
+
+_lock = threading.Lock()
+_ready: dict[str, Any] = {}
+_warmup: dict[str, float] = {}
+_notes: dict[str, str] = {}
+
+
+def _build(name: str) -> tuple[Any, str]:
+    from numba.core import config as nconfig
+
+    from pourfeel.estimators.jit import usable_cache_dir
+
+    py, sigs = _SIGS[name]
+    disp = numba.njit(cache=False, nogil=True, boundscheck=False, error_model="numpy")(py)
+    where = usable_cache_dir()
+    note = "compiled in memory (cache refused)"
+    if where is not None:
+        # numba's cache=True, pinned to the checked folder whatever NUMBA_CACHE_DIR says (as the
+        # training kernel does)
+        saved = (nconfig.CACHE_DIR, getattr(nconfig, "CACHE_LOCATOR_CLASSES", None))
+        nconfig.CACHE_DIR = str(where)
+        if saved[1] is not None:
+            nconfig.CACHE_LOCATOR_CLASSES = ""
+        try:
+            disp.enable_caching()
+        finally:
+            nconfig.CACHE_DIR = saved[0]
+            if saved[1] is not None:
+                nconfig.CACHE_LOCATOR_CLASSES = saved[1]
+        note = f"cached in {where}"
+    for sig in sigs:
+        disp.compile(sig)  # loaded from the cache when it is there, else compiled (and saved)
+    return disp, note
+
+
+def kernel(name: str) -> Any:
+    """The compiled kernel ``name`` (one of :data:`NAMES`), built or loaded on first use."""
+    fn = _ready.get(name)
+    if fn is not None:
+        return fn
+    with _lock:
+        fn = _ready.get(name)
+        if fn is None:
+            t0 = time.perf_counter()
+            fn, _notes[name] = _build(name)
+            _warmup[name] = time.perf_counter() - t0
+            _ready[name] = fn
+    return fn
+
+
+NAMES = tuple(_SIGS)
+"""Every kernel of the simulator."""
+
+
+def warm_up() -> float:
+    """Get every kernel ready now; returns the seconds that took in this process (0 when they were)."""
+    t0 = time.perf_counter()
+    for name in NAMES:
+        kernel(name)
+    return time.perf_counter() - t0
+
+
+def warmup_seconds() -> dict[str, float]:
+    """Seconds each kernel took to get ready (compile or cache load) in this process."""
+    return dict(_warmup)
+
+
+def notes() -> dict[str, str]:
+    """Where each built kernel came from (its cache folder, or compiled in memory)."""
+    return dict(_notes)
+
+
+__all__ = ["LOAD_FIELDS", "NAMES", "kernel", "notes", "warm_up", "warmup_seconds"]
