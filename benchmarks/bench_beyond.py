@@ -8,6 +8,10 @@ Modes:
 * ``--sensitivity``: the predictive stop with the F/T plate on Table II for a range of the
   controller's assumed discharge coefficient and lag factor (the world's own water keeps its
   values): how much a mis-calibrated outflow model costs.
+* ``--calibrate``: each source's stop rule for the new controller (``reproduce``'s
+  ``BEYOND_STOP``), chosen on campaign-style pours (campaign seed 777, drawn as the training
+  campaign draws its trials; none of the protocols' trials) with the fast approach: Avg / RMSE /
+  Std of the paper's stop and of the predictive one.
 * ``--weigh``: why the fast approach plans with the stated fill rather than a weighed one. At
   the pour pose the held cup is weighed from the joint torques alone (``J^{+T}`` of the torques
   less the nominal arm's gravity load, the cup and its water removed from the model): the error
@@ -17,6 +21,7 @@ Usage:
   python benchmarks/bench_beyond.py [--protocols table2,novel-locations,novel-grasps,user]
       [--sources ft,analytical-fz,proprioceptive] [--models DIR] [--workers 2] [--json]
   python benchmarks/bench_beyond.py --sensitivity
+  python benchmarks/bench_beyond.py --calibrate --models DIR [--trials 16]
   python benchmarks/bench_beyond.py --weigh [--trials 12]
 """
 
@@ -72,6 +77,40 @@ def sensitivity(workers: int) -> list[dict]:
     return rows
 
 
+def calibrate(models_dir, sources, trials: int) -> dict:
+    from pourfeel.control.controller import ControllerParams, PourController, run_pour
+    from pourfeel.data.campaign import sample_trial
+    from pourfeel.pour import LEARNED, cup_model, load_models_dir, make_feedback
+    from pourfeel.sim.world import SimCell, SimRobot, WorldConfig
+
+    models = load_models_dir(models_dir) if models_dir else None
+    w = WorldConfig()
+    out: dict = {}
+    for src in sources:
+        if src in LEARNED + ("hybrid",) and (not models or src not in models):
+            continue
+        for stop in ("paper", "predictive"):
+            cp = ControllerParams(stop=stop, approach="fast")
+            errs = []
+            for i in range(trials):
+                tr = sample_trial(777, i)
+                cell = SimCell(w, source_ml=tr.source_ml, seed=tr.sim_seed)
+                fb = make_feedback(src, cell, dict(models) if models else None, source_ml=tr.source_ml)
+                ctl = PourController(cp, control_period=cell.dt, cup=cup_model(cell, cp))
+                robot = SimRobot(cell)
+                cell.go_to_pour_pose()
+                for _ in range(20):
+                    fb.update(robot.read())
+                    robot.tick()
+                run_pour(robot, ctl, fb, tr.target_n, pour_rate_nps=tr.speed_nps, source_n=tr.source_n,
+                         baseline_s=1.0, pre_tilt_s=2.0)
+                cell.settle_liquid()
+                errs.append(cell.totals_ml()["received_ml"] - tr.target_ml)
+            e = np.array(errs)
+            out.setdefault(src, {})[stop] = (float(e.mean()), float(np.sqrt((e ** 2).mean())), float(e.std()))
+    return out
+
+
 def weigh(trials: int) -> dict:
     import mujoco
 
@@ -122,6 +161,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--sensitivity", action="store_true")
     ap.add_argument("--weigh", action="store_true")
+    ap.add_argument("--calibrate", action="store_true")
     ap.add_argument("--trials", type=int, default=12)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
@@ -130,6 +170,18 @@ def main() -> None:
         print(json.dumps(res, indent=2) if a.json else
               f"held-weight fill error over {res['trials']} trials: mean {res['mean_ml']:+.1f} ml, "
               f"std {res['std_ml']:.1f} ml, worst {res['max_abs_ml']:.1f} ml")
+        return
+    if a.calibrate:
+        res = calibrate(a.models, a.sources.split(",") if a.sources != "ft,analytical-fz" else
+                        ["ft", "analytical-fz", "proprioceptive", "hybrid"], a.trials if a.trials != 12 else 16)
+        if a.json:
+            print(json.dumps(res, indent=2))
+            return
+        print("| source | paper's stop Avg/RMSE/Std | predictive Avg/RMSE/Std | chosen |\n|:---|---:|---:|:---|")
+        for src, r in res.items():
+            p, q = r["paper"], r["predictive"]
+            print(f"| {src} | {p[0]:+.1f} / {p[1]:.1f} / {p[2]:.1f} | {q[0]:+.1f} / {q[1]:.1f} / {q[2]:.1f} | "
+                  f"{'paper' if p[1] < q[1] else 'predictive'} |")
         return
     if a.sensitivity:
         rows = sensitivity(a.workers)

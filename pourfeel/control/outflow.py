@@ -70,8 +70,9 @@ class OutflowParams(Params):
                "short against the ~1 s over which the flow changes near the target",
     )
     lag_factor: float = param(
-        0.6, lo=0.0, hi=2.0, unit="1",
-        doc="fraction of the feedback's lag whose flow counts as not yet seen",
+        0.6, lo=-5.0, hi=2.0, unit="1",
+        doc="fraction of the feedback's lag whose flow counts as not yet seen (< 0: a source that "
+            "reads ahead of the water that has left)",
         source="calibrated on 16 campaign-style F/T pours of campaign seed 777 (not the protocols): "
                "mean error +2.9 / +0.9 / -1.2 / -3.3 ml at 0.25 / 0.5 / 0.75 / 1.0. The slope of a "
                "flow slowing towards the target lags it, and a noisy prediction fires on its "

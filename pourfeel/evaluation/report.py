@@ -263,10 +263,14 @@ def _beyond_section(beyond: Mapping[str, Any] | None) -> str:
     if not beyond or not beyond.get("protocols"):
         return "_Not evaluated._"
     new = beyond.get("controller", {}).get("new", {})
+    stop = new.get("stop")
+    rules = (", ".join(f"{s}: {r}" for s, r in stop.items()) if isinstance(stop, Mapping) else str(stop))
     L = [f"The paper's controller (stop when the feedback reaches the target; slow tilt from upright) next to "
-         f"the new one (stop `{new.get('stop')}`: the feedback plus the water predicted still to land; approach "
-         f"`{new.get('approach')}`: a fast tilt to a margin short of the stated fill's onset angle). The paper's "
-         "tables above are the paper's controller alone. Duration: tilt start to upright [s].", ""]
+         f"the new one (approach `{new.get('approach')}`: a fast tilt to a margin short of the stated fill's onset "
+         f"angle; stop per source, {rules}: `predictive` stops when the feedback plus the water predicted "
+         "still to land reaches the target, `paper` when the feedback does; each source's rule is the one that "
+         "did better on campaign-style pours, not on these protocols). The paper's tables above are the "
+         "paper's controller alone. Duration: tilt start to upright [s].", ""]
     for name, both in beyond["protocols"].items():
         p_res, n_res = as_result(both["paper"]), as_result(both["new"])
         L += [f"### {_BEYOND_TITLES.get(name, name)}", "",

@@ -463,8 +463,18 @@ def _train_hybrid(ds: Dataset, model_dir: Path, sz: ReproduceSizes, seed: int) -
     return {"hybrid": load_hybrid(model_dir / "hybrid")}, summary
 
 
-BEYOND_CONTROLLER = {"stop": "predictive", "approach": "fast"}
-"""The controller of the "Beyond the paper" section (its "new" columns)."""
+BEYOND_APPROACH = "fast"
+"""The approach of the "Beyond the paper" section's new controller (every source)."""
+
+BEYOND_STOP: dict[str, str] = {"ft": "predictive", "analytical-fz": "predictive", "proprioceptive": "predictive",
+                               "hybrid": "paper"}
+"""Its stop rule per source: the one that ended campaign-style pours (campaign seed 777, none of the
+protocols' trials) closer to their targets, with the fast approach (``python
+benchmarks/bench_beyond.py --calibrate --models DIR``). RMSE [ml], paper's stop / predictive: F/T
+10.1 / 2.3, Analytical Fz 13.1 / 5.1, Proprioceptive 4.4 / 4.3, hybrid 2.8 / 12.1. The readings of
+the plate and of Analytical Fz lag the water that has left; the hybrid estimate, trained on the
+plate a fall time later with the rate of Analytical Fz and the wrist's speed among its inputs,
+already counts what is about to land, and a prediction on top stops it early."""
 
 BEYOND_SOURCES: tuple[str, ...] = ("ft", "analytical-fz", "proprioceptive", "hybrid")
 """Sources compared with both controllers (those the run has: a learned one needs its model)."""
@@ -473,7 +483,7 @@ BEYOND_SOURCES: tuple[str, ...] = ("ft", "analytical-fz", "proprioceptive", "hyb
 def beyond_the_paper(models: Mapping[str, Any], world: WorldConfig, paper_evals: Mapping[str, EvaluationResult],
                      sz: ReproduceSizes, seed: int, progress: bool, workers: int) -> dict[str, Any]:
     """Every protocol (the paper's three and ``user``) poured with the paper's controller and with
-    :data:`BEYOND_CONTROLLER`; the paper's tables are untouched (their pours are reused for the
+    the fast approach and each source's :data:`BEYOND_STOP`; the paper's tables are untouched (their pours are reused for the
     paper's column where the same source ran them).
 
     Returns ``{"controller": {"paper": ..., "new": ...}, "sources": [...], "protocols": {name:
@@ -485,8 +495,9 @@ def beyond_the_paper(models: Mapping[str, Any], world: WorldConfig, paper_evals:
 
     usable = feedbacks_for(world)
     srcs = [s for s in BEYOND_SOURCES if s in usable and (s not in LEARNED or s in models)]
-    new_cp = ControllerParams(**BEYOND_CONTROLLER)
-    out: dict[str, Any] = {"controller": {"paper": {"stop": "paper", "approach": "paper"}, "new": dict(BEYOND_CONTROLLER)},
+    stops = {s: BEYOND_STOP.get(s, "predictive") for s in srcs}
+    out: dict[str, Any] = {"controller": {"paper": {"stop": "paper", "approach": "paper"},
+                                          "new": {"approach": BEYOND_APPROACH, "stop": stops}},
                            "sources": srcs, "protocols": {}}
     for name in (*BUILTIN, *EXTRA):
         proto = load_protocol(name, LOCATION_NAMES, GRASP_NAMES)
@@ -499,6 +510,16 @@ def beyond_the_paper(models: Mapping[str, Any], world: WorldConfig, paper_evals:
                      if s in reuse or (paper is not None and s in paper.sources)}
         paper_res = EvaluationResult(proto.name, by_source, trial_names=tuple(t.name for t in proto.trials),
                                      seed=seed, wall_s=(paper.wall_s if paper else 0.0), workers=workers)
-        new = evaluate(models, proto, world, srcs, seed, progress, workers=workers, controller=new_cp)
+        parts: dict[str, Any] = {}
+        wall = 0.0
+        for rule in dict.fromkeys(stops.values()):
+            group = [s for s in srcs if stops[s] == rule]
+            ev = evaluate(models, proto, world, group, seed, progress, workers=workers,
+                          controller=ControllerParams(stop=rule, approach=BEYOND_APPROACH))
+            parts.update(ev.sources)
+            wall += ev.wall_s
+        new = EvaluationResult(proto.name, {s: parts[s] for s in srcs if s in parts},
+                               trial_names=tuple(t.name for t in proto.trials), seed=seed, wall_s=wall,
+                               workers=workers, stop="per source", approach=BEYOND_APPROACH)
         out["protocols"][name] = {"paper": paper_res.to_json(), "new": new.to_json()}
     return out
