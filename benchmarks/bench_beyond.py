@@ -28,7 +28,6 @@ Usage:
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import math
 import time
@@ -112,12 +111,8 @@ def calibrate(models_dir, sources, trials: int) -> dict:
 
 
 def weigh(trials: int) -> dict:
-    import mujoco
-
-    from pourfeel.kinematics import EndEffectorWrench
-    from pourfeel.sim.arms import joint_names_in
+    from pourfeel.control.approach import HeldWeight
     from pourfeel.sim.world import SimCell, SimRobot, WorldConfig
-    from pourfeel.units import GRAVITY
 
     w = WorldConfig()
     errs = []
@@ -126,27 +121,15 @@ def weigh(trials: int) -> dict:
         cell = SimCell(w, source_ml=fill, seed=seed)
         cell.go_to_pour_pose()
         robot = SimRobot(cell)
-        m = copy.deepcopy(cell.nominal)  # the arm without its load: the cup and water weigh nothing
-        for body in ("cup", "liquid"):
-            b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
-            m.body_mass[b] = 0.0
-            m.body_inertia[b] = 0.0
-        d = mujoco.MjData(m)
-        ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in joint_names_in(m)]
-        qadr, dadr = m.jnt_qposadr[ids], m.jnt_dofadr[ids]
-        wrench = EndEffectorWrench(cell.nominal).wrench
+        scale = HeldWeight(cell.nominal, w.source_container.empty_mass_kg)
         for _ in range(20):
             robot.read()
             robot.tick()
-        fz = []
         for _ in range(100):  # the paper's 1 s baseline
             s = robot.read()
-            d.qpos[qadr] = s.q
-            mujoco.mj_forward(m, d)
-            fz.append(wrench(s.q, s.tau.mean(axis=0) - d.qfrc_bias[dadr])[2])
+            scale.push(s.q, s.tau.mean(axis=0))
             robot.tick()
-        est = (float(np.mean(fz)) / GRAVITY - w.source_container.empty_mass_kg) * 1000.0
-        errs.append(est - fill)
+        errs.append(scale.fill(0.0).volume_m3 * 1e6 - fill)
     e = np.array(errs)
     return {"trials": trials, "mean_ml": float(e.mean()), "std_ml": float(e.std()), "max_abs_ml": float(np.abs(e).max())}
 

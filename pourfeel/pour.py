@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from pourfeel.control.approach import HeldWeight
 from pourfeel.control.controller import (
     ControllerParams,
     PourController,
@@ -180,6 +181,13 @@ def make_feedback(kind: str, cell: SimCell, models: dict | None = None,
                            delay_s=delay)
 
 
+def held_scale(cell: Any, params: ControllerParams) -> HeldWeight | None:
+    """The arm's own weighing of the held water, for the fast approach (None otherwise)."""
+    if params.approach != "fast":
+        return None
+    return HeldWeight(cell.nominal, cell.config.source_container.empty_mass_kg)
+
+
 def cup_model(cell: SimCell, params: ControllerParams) -> CupModel | None:
     """The controller's model of the source cup when its stop or approach needs one."""
     if params.stop == "paper" and params.approach == "paper":
@@ -285,7 +293,8 @@ def closed_loop_pour(
     if view is not None:
         view.begin(cell=cell, target_ml=target_ml, source_ml=source_ml, feedback=feedback)
     trace = run_pour(robot, ctl, fb, ml_to_newton(target_ml), pour_rate_nps=ml_to_newton(speed_mlps),
-                     source_n=ml_to_newton(source_ml), baseline_s=1.0, pre_tilt_s=2.0, callback=on_tick)
+                     source_n=ml_to_newton(source_ml), baseline_s=1.0, pre_tilt_s=2.0, callback=on_tick,
+                     scale=held_scale(cell, cp))
     if logger is not None:
         # logging goes on for 4 s after the target, the wrist upright and still
         n_max = int(10.0 / cell.dt)

@@ -31,7 +31,7 @@ from enum import IntEnum, StrEnum
 import numpy as np
 
 from pourfeel.config import Params, param
-from pourfeel.control.approach import ApproachParams, FastApproach
+from pourfeel.control.approach import ApproachParams, FastApproach, FillEstimate, HeldWeight
 from pourfeel.control.feedback import FeedbackReading, WeightFeedback
 from pourfeel.control.onset import OnsetDetector, OnsetParams
 from pourfeel.control.outflow import CupModel, OutflowParams
@@ -305,6 +305,8 @@ class PourController:
         self.predicted_n = _NAN
         self.fast_until = _NAN
         self.fast_end_t = _NAN
+        self.fast_note = ""
+        self.fill_m3 = _NAN
         self.noise: dict[str, float] = {}
         self._too_noisy = ""
         self._fast: FastApproach | None = None
@@ -406,6 +408,7 @@ class PourController:
         pour_rate_nps: float | None = None,
         source_n: float | None = None,
         delay_s: float = 0.05,
+        fill: FillEstimate | None = None,
     ) -> None:
         """Begin a pour at robot time ``t`` [s] (the wrist upright and still).
 
@@ -415,6 +418,7 @@ class PourController:
             source_n: weight in the source container [N] if known; bounds the plausible feedback
                 (and is the fill the fast approach plans with).
             delay_s: the feedback's lag behind the water leaving the lip [s] (predictive stop).
+            fill: the water weighed in the source (fast approach).
 
         The readings given to :meth:`observe_hold` since the last :meth:`reset_hold` set how much
         noise the checks allow for.
@@ -443,19 +447,40 @@ class PourController:
         self.detail = ""
         self.t_start = float(t)
         self._t_prev = float(t)
-        if self.params.approach == "fast" and self.source_n is not None:
-            self._fast = self._plan_fast()
+        if self.params.approach == "fast" and (self.source_n is not None or fill is not None):
+            self._fast = self._plan_fast(fill)
         self.state = State.TILT
 
-    def _plan_fast(self) -> FastApproach | None:
-        """The fast tilt to the stated fill's onset angle less the margins (None: nothing to gain)."""
+    def _plan_fast(self, fill: FillEstimate | None) -> FastApproach | None:
+        """The fast tilt to the fill's onset angle less the margins (None: the paper's approach).
+
+        The fill is the stated one (``source_n``) and the weighed one combined by their variances
+        (the stated one dominates: 10 ml against 165 ml); either alone when the other is missing.
+        A stated fill the weighing contradicts (more than ``sigma_k`` combined deviations apart)
+        is not trusted: the paper's slow approach runs instead, and :attr:`fast_note` says why."""
         fp = self.params.fast
-        vol = self.source_n / (WATER_DENSITY * GRAVITY)  # type: ignore[operator]
-        upper = vol + fp.sigma_k * fp.fill_sigma_ml * 1e-6
+        est: list[tuple[float, float]] = []
+        if self.source_n is not None:
+            est.append((self.source_n / (WATER_DENSITY * GRAVITY), fp.fill_sigma_ml * 1e-6))
+        if fill is not None and fill.sigma_m3 > 0.0:
+            est.append((fill.volume_m3, fill.sigma_m3))
+        if len(est) == 2:
+            (v1, s1), (v2, s2) = est
+            gap = abs(v1 - v2)
+            if gap > fp.sigma_k * math.hypot(s1, s2):
+                self.fast_note = (f"fast approach not used: the stated fill and the weighed one differ by "
+                                  f"{gap * 1e6:.0f} ml, more than {fp.sigma_k:g} standard deviations")
+                return None
+            if s1 > 0.0:
+                w1, w2 = 1.0 / (s1 * s1), 1.0 / (s2 * s2)
+                est = [((w1 * v1 + w2 * v2) / (w1 + w2), 1.0 / math.sqrt(w1 + w2))]
+        vol, sigma = est[0]
+        upper = vol + fp.sigma_k * sigma
         switch = self.cup.onset_angle(upper) - fp.margin  # type: ignore[union-attr]
         if not switch > 0.0:
             return None
         self.fast_until = switch
+        self.fill_m3 = vol
         return FastApproach(fp, switch, self._tilt_speed, self.control_period)
 
     # -- the tick --------------------------------------------------------------------------------
@@ -599,7 +624,7 @@ class PourController:
         p = self.params
         t, tilt = snapshot.t, snapshot.tilt
         self.outcome = outcome
-        self.detail = detail
+        self.detail = detail + (f"; {self.fast_note}" if self.fast_note else "")
         self.stop_t = t
         self.stop_tilt = tilt
         self.reference_n = _NAN
@@ -769,6 +794,7 @@ def run_pour(
     baseline_s: float = 1.0,
     pre_tilt_s: float = 0.0,
     callback: TickCallback | None = None,
+    scale: HeldWeight | None = None,
 ) -> PourTrace:
     """Run one pour: baseline, optional hold, then the controller until DONE.
 
@@ -786,6 +812,8 @@ def run_pour(
             a baseline the caller has already frozen.
         pre_tilt_s: further hold before the tilt [s] (the paper logs 2 s before tilting).
         callback: per-tick hook, e.g. the data logger.
+        scale: weighs the held water during the baseline (the fast approach plans with it, with
+            the stated fill when there is one).
 
     Returns:
         the trace of every tick and how the pour ended.
@@ -822,6 +850,8 @@ def run_pour(
             feedback.reset()
             feedback.start_baseline()
         controller.reset_hold()
+        if scale is not None:
+            scale.reset()
         for k in range(n_base + n_pre):
             snap = robot.read()
             reading = feedback.update(snap)
@@ -829,6 +859,8 @@ def run_pour(
                 feedback.freeze_baseline()
             elif k >= n_base:
                 controller.observe_hold(reading)
+            if scale is not None and k < n_base and len(snap.tau):
+                scale.push(snap.q, snap.tau.mean(axis=0))
             robot.command_wrist_velocity(0.0)
             row = rows[i]
             row[0], row[1], row[3], row[4] = snap.t, reading.value_n, 0.0, snap.tilt
@@ -837,8 +869,9 @@ def run_pour(
                 callback(snap, reading, controller)
             robot.tick()
 
+        weighed = None if scale is None else scale.fill(controller.params.fast.weigh_sigma_ml)
         controller.start(robot.now(), target_n, pour_rate_nps, source_n,
-                         delay_s=float(getattr(feedback, "delay_s", 0.05)))
+                         delay_s=float(getattr(feedback, "delay_s", 0.05)), fill=weighed)
         while True:
             if i >= cap:
                 raise PourfeelError(

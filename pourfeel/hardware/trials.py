@@ -68,7 +68,7 @@ def run_hardware_trial(spec: TrialSpec, *, robot_factory: Callable[[], Any], sca
 def _hardware_trial(spec: TrialSpec, *, robot_factory: Callable[[], Any], scale: Scale, world: WorldConfig,
                     operator: Operator, transfer_speed: float, drain_s: float,
                     controller: ControllerParams | None, view: Any):
-    from pourfeel.pour import cup_model
+    from pourfeel.pour import cup_model, held_scale
     from pourfeel.robot.session import plan_pour
 
     operator(_prompt(spec))
@@ -127,7 +127,8 @@ def _hardware_trial(spec: TrialSpec, *, robot_factory: Callable[[], Any], scale:
             # 2 s before the tilt as the paper logs, plus 5 ticks: a real clock's jitter must not make
             # the logged pre-tilt hold a few ms short
             trace = run_pour(sr, ctl, fb, spec.target_n, pour_rate_nps=spec.speed_nps, source_n=spec.source_n,
-                             baseline_s=1.0, pre_tilt_s=2.0 + 5 * robot.control_period, callback=on_tick)
+                             baseline_s=1.0, pre_tilt_s=2.0 + 5 * robot.control_period, callback=on_tick,
+                             scale=held_scale(cell, cp))
             # the log goes on for 4 s after the target, the wrist upright and still
             k = 0
             while logger.target_marked and not logger.done and k < int(10.0 / robot.control_period):

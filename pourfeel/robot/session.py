@@ -285,7 +285,7 @@ def hardware_pour(robot: HardwareRobot, world: WorldConfig, *, source_ml: float,
     A ``view`` (:class:`~pourfeel.live.PourView`) is fed every control tick of the pour (its time
     series; no 3D cell on hardware); it only reads, and the caller ends it with the result.
     """
-    from pourfeel.pour import cup_model, make_feedback
+    from pourfeel.pour import cup_model, held_scale, make_feedback
 
     wall0 = time.perf_counter()
     sp = params or SessionParams()
@@ -361,7 +361,8 @@ def hardware_pour(robot: HardwareRobot, world: WorldConfig, *, source_ml: float,
             if view is not None:
                 view.begin(target_ml=target_ml, source_ml=source_ml, feedback=feedback, robot=robot_name)
             trace = run_pour(timed, ctl, fb, ml_to_newton(target_ml), pour_rate_nps=ml_to_newton(speed_mlps),
-                             source_n=ml_to_newton(source_ml), baseline_s=1.0, pre_tilt_s=2.0, callback=on_tick)
+                             source_n=ml_to_newton(source_ml), baseline_s=1.0, pre_tilt_s=2.0, callback=on_tick,
+                             scale=held_scale(cell, plan.controller))
         except PourRefused as exc:
             robot.stop()
             return result("refused", "not_moved", str(exc))

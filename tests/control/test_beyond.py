@@ -232,3 +232,56 @@ def test_controller_params_round_trip_the_new_choices():
     assert cp.stop == "predictive" and cp.approach == "fast"
     with pytest.raises(ConfigError):
         ControllerParams(stop="early").validate()
+
+
+# -- weighing the fill with the arm -------------------------------------------------------
+
+
+def _weigh(world: WorldConfig, fill_ml: float, seed: int = 0):
+    from pourfeel.control.approach import HeldWeight
+    from pourfeel.sim.world import SimCell, SimRobot
+
+    cell = SimCell(world, source_ml=fill_ml, seed=seed)
+    cell.go_to_pour_pose()
+    robot = SimRobot(cell)
+    scale = HeldWeight(cell.nominal, world.source_container.empty_mass_kg)
+    for _ in range(20):
+        robot.read()
+        robot.tick()
+    for _ in range(100):
+        s = robot.read()
+        scale.push(s.q, s.tau.mean(axis=0))
+        robot.tick()
+    return scale.fill(10.0)
+
+
+def test_held_weight_is_the_water_when_the_sensors_are_ideal():
+    """The weighing's physics: with error-free torque sensors and the true model equal to the
+    nominal one, J^{+T} of the torques less the arm's own load is the cup and its water."""
+    from pourfeel.sim.arm import PerturbationParams
+    from pourfeel.sim.sensors import TorqueSensorParams
+
+    ideal = dataclasses.replace(WorldConfig(), torque_sensors=TorqueSensorParams.ideal(),
+                                truth=PerturbationParams(mass_rel_std=0.0, com_std=0.0))
+    for fill in (150.0, 300.0):
+        est = _weigh(ideal, fill)
+        assert est is not None and abs(est.volume_m3 * 1e6 - fill) < 15.0, est
+        assert est.sigma_m3 >= 10e-6
+
+
+def test_a_stated_fill_the_weighing_contradicts_gets_the_papers_approach(cup):
+    from pourfeel.control.approach import FillEstimate
+
+    cp = ControllerParams(approach="fast")
+    c = PourController(cp, control_period=DT, cup=cup)
+    c.start(0.0, target_n=0.5, source_n=ml_to_newton(100.0),
+            fill=FillEstimate(ml_to_m3(100.0 + 700.0), ml_to_m3(cp.fast.weigh_sigma_ml)))
+    assert math.isnan(c.fast_until) and "differ by 700 ml" in c.fast_note
+    agree = PourController(cp, control_period=DT, cup=cup)
+    agree.start(0.0, target_n=1.0, source_n=ml_to_newton(220.0),
+                fill=FillEstimate(ml_to_m3(260.0), ml_to_m3(cp.fast.weigh_sigma_ml)))
+    assert agree.fast_until == agree.fast_until and 220e-6 < agree.fill_m3 < 222e-6  # the stated fill dominates
+    alone = PourController(cp, control_period=DT, cup=cup)
+    alone.start(0.0, target_n=1.0, fill=FillEstimate(ml_to_m3(220.0), ml_to_m3(cp.fast.weigh_sigma_ml)))
+    # only the weighed fill: its 165 ml uncertainty pulls the switch far earlier than a stated fill's
+    assert (math.isnan(alone.fast_until) or alone.fast_until < agree.fast_until - 0.2)
