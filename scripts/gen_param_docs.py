@@ -1,4 +1,4 @@
-"""Write docs/parameters.md from the world's parameter definitions.
+"""Write docs/parameters.md (and docs/population.md) from the world's parameter definitions.
 
     python scripts/gen_param_docs.py            # (re)write docs/parameters.md
     python scripts/gen_param_docs.py --check    # exit 1 if the committed file is out of date
@@ -25,6 +25,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=DEFAULT, help="where to write (default: docs/parameters.md)")
     ap.add_argument("--check", action="store_true", help="only check that the file is up to date")
     args = ap.parse_args(argv)
+    if args.out == DEFAULT:  # the robot population's table lives next to it
+        from pourfeel.sim.population import render_population_md
+
+        pop = DEFAULT.parent / "population.md"
+        if args.check and (pop.read_text() if pop.exists() else "") != render_population_md():
+            print(f"{pop} is out of date; run: python scripts/gen_param_docs.py", file=sys.stderr)
+            return 1
+        if not args.check:
+            pop.write_text(render_population_md())
     text = render_parameters_md()
     if args.check:
         current = args.out.read_text() if args.out.exists() else ""

@@ -52,5 +52,8 @@ def collect(out_dir: str | Path, params: CampaignParams, world: WorldConfig | No
     :class:`~pourfeel.live.LiveTarget`) every trial's pour is streamed there as well."""
     world = world or WorldConfig()
     fn = functools.partial(run_logged_trial, world=world, live=live)
+    world_json = flatten(world)
+    if world_json.get("robot_seed") == -1:  # the default robot: datasets collected before the key resume
+        del world_json["robot_seed"]
     return run_campaign(out_dir, params, fn, workers=workers, progress=progress,
-                        world_config_json=flatten(world))
+                        world_config_json=world_json)

@@ -108,6 +108,10 @@ class WorldConfig(Params):
     truth_seed: int = param(7, lo=0, hi=2**31 - 1,
                             doc="seed of the true model's deviation from the nominal one (fixed per robot)",
                             source="one robot: its masses and sensor gains do not change between trials")
+    robot_seed: int = param(-1, lo=-1, hi=2**31 - 1,
+                            doc="draws a whole robot (true masses and COMs, sensor units, error magnitudes; "
+                            "docs/population.md); the file's other keys win over the draw; -1: the default robot",
+                            source="design: a population of robots tells a method's property from one draw's")
 
     def validate(self) -> None:
         ratio = self.robot.control_period_s / self.cell.arm.timestep
@@ -158,7 +162,14 @@ def load_world(path: str | None, arm: str | None = None) -> WorldConfig:
         raise ConfigError(f"{path}: the cup's geometry and mass live in [source_container], not [cell.cup]; "
                           "valid keys there: inner_radius_m, inner_height_m, profile_z_m, profile_r_m, "
                           "wall_thickness_m, empty_mass_kg")
-    return apply_overrides(cfg, raw, source=path)
+    cfg = apply_overrides(cfg, raw, source=path)
+    if cfg.robot_seed != -1:  # the drawn robot, then the file's own keys on top of it
+        from pourfeel.sim.population import draw_robot
+
+        if cfg.arm.name != "gen3":
+            raise ConfigError(f"{path}: robot_seed draws a Gen3 robot; the file's arm is {cfg.arm.name!r}")
+        cfg = apply_overrides(draw_robot(WorldConfig(), cfg.robot_seed), raw, source=path)
+    return cfg
 
 
 _GEN3_ONLY = {"torque_sensors": "arm.fr3_torque_sensors", "cell.gripper": "arm.franka_hand",
