@@ -741,6 +741,55 @@ def reproduce(
         console.print(f"elapsed {res['elapsed_s']:.0f} s")
 
 
+# ------------------------------------------------------------------------------------- study
+study_app = typer.Typer(no_args_is_help=True, rich_markup_mode=None,
+                        help="Studies over many simulated robots (what is the method's, what one robot's).")
+app.add_typer(study_app, name="study")
+
+
+@study_app.command("robots")
+def study_robots_cmd(
+    robots: Annotated[int, typer.Option("--robots", help="Robots to draw (robot_seed 0 .. N-1; docs/population.md).")],
+    noise_scale: Annotated[str, typer.Option("--noise-scale", help="Comma-separated factors on the torque sensors' noise, offset and drift magnitudes (a grid axis), e.g. 1,2,4.")] = "1",
+    grasp_tolerance_mm: Annotated[str, typer.Option("--grasp-tolerance-mm", help="Comma-separated per-trial grasp error bounds [mm] (a grid axis; the paper: 1), e.g. 1,2,3.")] = "1",
+    quick: Annotated[bool, typer.Option("--quick", help="reproduce --quick's sizes for every robot.")] = False,
+    workers: Annotated[int | None, typer.Option(help="Worker processes, 1 to 4 per core (default: one per core).")] = None,
+    out: Annotated[Path, typer.Option(help="Study folder (re-running it skips the finished robots).")] = Path("runs/study-robots"),
+    as_json: JsonOpt = False,
+) -> None:
+    """For each robot (and grid cell): collect, train, evaluate offline and on table2, novel-locations and
+    novel-grasps; then report.md, metrics.json and box plots across robots.
+
+    With --json, prints {"paths", "wall_s", "per_robot"}.
+    """
+    from pourfeel.study import check_robots, check_study_folder, parse_floats
+    from pourfeel.study import study_robots as run
+
+    try:
+        check_robots(robots)
+        noise = parse_floats("--noise-scale", noise_scale, 0.0, 100.0, lo_open=True)
+        grasp = parse_floats("--grasp-tolerance-mm", grasp_tolerance_mm, 0.0, 5.0, unit="mm")
+        _workers("--workers", workers)
+        check_study_folder(out, option="--out")
+
+        def said(row: dict) -> None:
+            if not as_json:
+                w = "" if row["wall_s"] is None else f" in {row['wall_s']:.0f} s"
+                err.print(f"{row['cell']} robot {row['robot_seed']}: {'reused' if row['skipped'] else 'done' + w}")
+
+        res = run(out, robots, noise, grasp, quick=quick, workers=workers, progress=not as_json, on_robot=said)
+    except PourfeelError as exc:
+        _fail(exc, as_json)
+    except OSError as exc:
+        _fail(f"cannot write the study folder {out}: {exc.strerror or exc} (finished robots are kept; run again "
+              "to resume)", as_json, code=EXIT_FAILED)
+    if as_json:
+        _json({k: res.get(k) for k in ("paths", "wall_s", "per_robot")})
+        return
+    console.print(f"[bold green]done[/]: {escape(res['paths']['report'])}")
+    console.print(f"elapsed {res['wall_s']:.0f} s")
+
+
 # ------------------------------------------------------------------------------- real robots
 def _kortex_robot(host: str, dry_run: bool = False):
     """A KortexRobot for ``host``: the wheel's absence and missing credentials are one line (exit 2)
