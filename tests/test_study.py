@@ -169,3 +169,14 @@ def test_a_second_run_skips_finished_robots_and_an_interrupted_one_resumes(tiny_
     seen.clear()
     st.study_robots(out, 1, sizes=TINY, workers=1, progress=False, sources=("analytical-fz", "ft"), on_robot=seen.append)
     assert seen[0]["skipped"] is False
+
+
+def test_grid_cells_have_their_own_folders_and_worlds():
+    assert st.Cell().name == "" and st.Cell(2.0, 1.0).name == "noise2_grasp1mm"
+    cells = [st.Cell(1.0, 1.0), st.Cell(4.0, 3.0)]
+    worlds = st.cell_worlds(2, cells)
+    base, hard = worlds[(cells[0], 1)], worlds[(cells[1], 1)]
+    assert base.robot_seed == hard.robot_seed == 1 and base.truth_seed == hard.truth_seed
+    assert hard.torque_sensors.noise_std_nm == pytest.approx(tuple(4 * x for x in base.torque_sensors.noise_std_nm))
+    assert hard.robot.grasp_perturbation_m == pytest.approx(0.003) and base.robot.grasp_perturbation_m == 0.001
+    assert worlds[(cells[0], 0)].truth_seed != base.truth_seed
