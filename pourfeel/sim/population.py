@@ -19,7 +19,8 @@ gives a spread, the row says it is a guess. ``docs/population.md`` is generated 
 
 ``robot_seed = -1`` (the default) is today's single robot, unchanged. In a world file,
 ``robot_seed = N`` draws robot N first and applies the file's other keys on top, so a key the
-file sets explicitly wins over the draw (see :func:`pourfeel.sim.world.load_world`).
+file sets explicitly wins over the draw (see :func:`pourfeel.sim.world.load_world`). In code,
+``WorldConfig(robot_seed=N)`` only records the number; ``draw_robot(world, N)`` makes the robot.
 """
 
 from __future__ import annotations
