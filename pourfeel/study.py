@@ -374,7 +374,9 @@ def plot_boxes(docs: Sequence[Mapping[str, Any]], path: Path, title: str = "") -
             data = [[v for v in (_rmse(d, proto, s, key) for d in docs) if v is not None] for s in sources]
             keep = [(s, v) for s, v in zip(sources, data, strict=True) if v]
             if keep:
-                ax.boxplot([v for _, v in keep], whis=(10, 90))
+                ax.boxplot([v for _, v in keep], whis=(10, 90), showfliers=False)
+                for k, (_, v) in enumerate(keep, start=1):  # every robot, as a dot
+                    ax.plot(np.full(len(v), k) + np.linspace(-0.12, 0.12, len(v)), v, "o", ms=3, color="0.3")
                 ax.set_xticks(range(1, len(keep) + 1), [s for s, _ in keep], rotation=30, ha="right", fontsize=8)
             if key == "avg_ml":
                 ax.axhline(0.0, color="0.6", lw=0.8)
@@ -383,7 +385,7 @@ def plot_boxes(docs: Sequence[Mapping[str, Any]], path: Path, title: str = "") -
                 ax.set_title(proto)
             ax.grid(axis="y", alpha=0.3)
     if title:
-        fig.suptitle(title + " (boxes: quartiles; whiskers: p10 .. p90)")
+        fig.suptitle(title + " (boxes: quartiles; whiskers: p10 .. p90; dots: robots)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
