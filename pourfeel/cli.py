@@ -783,6 +783,7 @@ def study_robots_cmd(
     quick: Annotated[bool, typer.Option("--quick", help="reproduce --quick's sizes for every robot.")] = False,
     workers: Annotated[int | None, typer.Option(help="Worker processes, 1 to 4 per core (default: one per core).")] = None,
     out: Annotated[Path, typer.Option(help="Study folder (re-running it skips the finished robots).")] = Path("runs/study-robots"),
+    ray: Annotated[str | None, typer.Option("--ray", help="Collect every robot's campaign on Ray: auto (a running cluster), local (a new instance here) or HOST:PORT; training and evaluation stay on this machine (--workers). Needs pip install -e \".[ray]\".")] = None,
     as_json: JsonOpt = False,
 ) -> None:
     """For each robot (and grid cell): collect, train, evaluate offline and on table2, novel-locations and
@@ -798,6 +799,7 @@ def study_robots_cmd(
         noise = parse_floats("--noise-scale", noise_scale, 0.0, 100.0, lo_open=True)
         grasp = parse_floats("--grasp-tolerance-mm", grasp_tolerance_mm, 0.0, 5.0, unit="mm")
         _workers("--workers", workers)
+        target = _ray_target(ray, None, None)
         check_study_folder(out, option="--out")
 
         def said(row: dict) -> None:
@@ -805,7 +807,8 @@ def study_robots_cmd(
                 w = "" if row["wall_s"] is None else f" in {row['wall_s']:.0f} s"
                 err.print(f"{row['cell']} robot {row['robot_seed']}: {'reused' if row['skipped'] else 'done' + w}")
 
-        res = run(out, robots, noise, grasp, quick=quick, workers=workers, progress=not as_json, on_robot=said)
+        res = run(out, robots, noise, grasp, quick=quick, workers=workers, progress=not as_json, on_robot=said,
+                  ray=target)
     except PourfeelError as exc:
         _fail(exc, as_json)
     except OSError as exc:

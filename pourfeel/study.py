@@ -207,8 +207,9 @@ def cell_worlds(robots: int, cells: Sequence[Cell]) -> dict[tuple[Cell, int], An
 # -------------------------------------------------------------------------------- one robot
 
 def run_robot(robot_dir: str | Path, world: Any, cell: Cell, sizes: ReproduceSizes, workers: int = 1,
-              progress: bool = False, sources: Sequence[str] | None = None) -> dict[str, Any]:
-    """Collect, train, evaluate offline and on :data:`PROTOCOLS` one robot into ``robot_dir``.
+              progress: bool = False, sources: Sequence[str] | None = None, ray: Any = None) -> dict[str, Any]:
+    """Collect, train, evaluate offline and on :data:`PROTOCOLS` one robot into ``robot_dir``
+    (the campaign on Ray with ``ray``, a :class:`~pourfeel.data.cluster.RayTarget`).
 
     Returns its ``robot.json`` document, with ``"skipped": True`` when ``robot_dir`` already held
     it for the same plan (nothing is rerun).
@@ -234,8 +235,11 @@ def run_robot(robot_dir: str | Path, world: Any, cell: Cell, sizes: ReproduceSiz
     timings: dict[str, float] = {}
     t_all = time.perf_counter()
     t0 = time.perf_counter()
-    collect(root / "dataset", CampaignParams(trials=sizes.trials, seed=seed), world, workers=workers,
-            progress=progress)
+    camp = CampaignParams(trials=sizes.trials, seed=seed)
+    if ray is not None:
+        collect(root / "dataset", camp, world, progress=progress, ray=ray)
+    else:
+        collect(root / "dataset", camp, world, workers=workers, progress=progress)
     timings["collect"] = time.perf_counter() - t0
     ds = Dataset.open(root / "dataset")
     t0 = time.perf_counter()
@@ -289,7 +293,7 @@ def study_robots(out_dir: str | Path, robots: int, noise_scales: Sequence[float]
                  grasp_tolerances_mm: Sequence[float] = (1.0,), quick: bool = False, workers: int | None = None,
                  progress: bool = True, *, sizes: ReproduceSizes | None = None,
                  sources: Sequence[str] | None = None, on_robot: Callable[[dict[str, Any]], None] | None = None,
-                 ) -> dict[str, Any]:
+                 ray: Any = None) -> dict[str, Any]:
     """Every robot of every cell, then ``metrics.json``, ``report.md`` and the box plots.
 
     Raises:
@@ -323,7 +327,7 @@ def study_robots(out_dir: str | Path, robots: int, noise_scales: Sequence[float]
     for c in cells:
         docs = []
         for i in range(robots):
-            d = run_robot(root / c.name / f"robot_{i}", worlds[(c, i)], c, sz, n_workers, progress, sources)
+            d = run_robot(root / c.name / f"robot_{i}", worlds[(c, i)], c, sz, n_workers, progress, sources, ray)
             docs.append(d)
             row = {"cell": c.name or "default", "robot_seed": i, "skipped": d["skipped"],
                    "wall_s": (d.get("timings_s") or {}).get("total")}

@@ -251,3 +251,26 @@ def test_reproduce_hands_its_campaign_to_ray(monkeypatch, tmp_path):
     with pytest.raises(Stop):
         rp.reproduce(tmp_path / "run", quick=True, workers=1, progress=False)
     assert "ray" not in seen and seen["workers"] == 1
+
+
+def test_study_hands_each_robots_campaign_to_ray(monkeypatch, tmp_path):
+    import pourfeel.data.collect as pc
+    from pourfeel.data.cluster import RayTarget
+    from pourfeel.evaluation.reproduce import ReproduceSizes
+    from pourfeel.study import study_robots
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake_collect(out, params, world, **kw):
+        seen.update(kw)
+        raise Stop
+
+    monkeypatch.setattr(pc, "collect", fake_collect)
+    target = RayTarget("local", num_cpus=2)
+    with pytest.raises(Stop):
+        study_robots(tmp_path / "s", 1, workers=1, progress=False, ray=target,
+                     sizes=ReproduceSizes(trials=4, epochs=1, table2_trials=1, novel_trials=1))
+    assert seen["ray"] is target and "workers" not in seen
