@@ -43,7 +43,7 @@ def test_fr3_reproduction_trains_proprioceptive_and_evaluates_what_the_arm_has(r
 def test_fr3_dataset_has_no_tactile_data_and_refuses_tactile_training(run, tmp_path):
     out, _ = run
     data = out / "dataset"
-    assert dataset_arm(data) == "fr3" and kinds_for_arm("fr3") == ("proprioceptive",)
+    assert dataset_arm(data) == "fr3" and kinds_for_arm("fr3") == ("proprioceptive", "hybrid")
     arrays, _ = Dataset.open(data).load_arrays(["bt1_e01", "ee_fz"], indices=[0])
     assert np.isnan(arrays["bt1_e01"]).all() and np.isfinite(arrays["ee_fz"]).all()
     with pytest.raises(ConfigError, match="BioTac.*fr3.*proprioceptive"):
