@@ -85,7 +85,10 @@ def _pour_proc(host: str, feedback: str, models: Path | None, out: Path) -> subp
     # a Python server sharing two cores with its client can pause for a few hundred ms; a real
     # robot would not, and the robot stops turning on its own 150 ms after the last command
     env = {**os.environ, "POURFEEL_FRANKA_STALE_S": "2.0"}
-    return subprocess.Popen(_cli(*args), stdout=open(out, "w"), stderr=subprocess.STDOUT, env=env)
+    # stdout is the JSON (the contract); the driver's own notices (franky's callback-queue
+    # warnings under load) go to stderr, kept beside it for the failure message
+    return subprocess.Popen(_cli(*args), stdout=open(out, "w"), stderr=open(out.with_suffix(".stderr"), "w"),
+                            env=env)
 
 
 def _train_fr3_proprioceptive(tmp: Path) -> Path:
@@ -122,8 +125,9 @@ def served_pours(tmp_path_factory):
             c.wait(timeout=max(5.0, POUR_TIMEOUT_S - (time.monotonic() - t0)))
         out = {}
         for name, s, c in (("analytical-fz", sa, clients[0]), ("proprioceptive", sb, clients[1])):
-            text = (tmp / f"pour_{name.split('-')[0]}.json").read_text()
-            assert c.returncode == 0, text[-3000:]
+            path = tmp / f"pour_{name.split('-')[0]}.json"
+            text = path.read_text()
+            assert c.returncode == 0, text[-2000:] + path.with_suffix(".stderr").read_text()[-2000:]
             out[name] = {"client": json.loads(text), "truth": s.stop(), "models": models}
         out["wall_s"] = time.monotonic() - t0
         yield out
