@@ -522,15 +522,15 @@ def usable_cache_dir() -> Path | None:
         return None
 
 
-def _compile(key: SizeKey) -> tuple[Any, str]:
-    """A compiled dispatcher of the step for ``key``, cached in :func:`cache_dir` when that is safe."""
+def cache_in_checked_folder(disp: Any) -> Any:
+    """Turn on numba's on-disk cache for dispatcher ``disp`` in the checked private folder
+    (:func:`usable_cache_dir`); return that folder, or None when it is refused (``disp`` then
+    compiles in memory). Used by every pourfeel kernel: the training step and the simulator's."""
     from numba.core import config as nconfig
 
-    disp = numba.njit(nogil=True, cache=False, boundscheck=False, error_model="numpy")(_make_step(*key))
     where = usable_cache_dir()
     if where is None:
-        disp.compile(_SIGNATURE)
-        return disp, f"numba kernel compiled in memory; cache refused: {_refusals[0]}"
+        return None
     # numba picks the cache folder when caching is enabled: pin it to the checked one (with only
     # numba's user-provided-folder locator), whatever NUMBA_CACHE_DIR says.
     saved = (nconfig.CACHE_DIR, getattr(nconfig, "CACHE_LOCATOR_CLASSES", None))
@@ -543,7 +543,16 @@ def _compile(key: SizeKey) -> tuple[Any, str]:
         nconfig.CACHE_DIR = saved[0]
         if saved[1] is not None:
             nconfig.CACHE_LOCATOR_CLASSES = saved[1]
+    return where
+
+
+def _compile(key: SizeKey) -> tuple[Any, str]:
+    """A compiled dispatcher of the step for ``key``, cached in :func:`cache_dir` when that is safe."""
+    disp = numba.njit(nogil=True, cache=False, boundscheck=False, error_model="numpy")(_make_step(*key))
+    where = cache_in_checked_folder(disp)
     disp.compile(_SIGNATURE)  # loaded from the cache when it is there, else compiled and saved
+    if where is None:
+        return disp, f"numba kernel compiled in memory; cache refused: {_refusals[0]}"
     return disp, f"numba kernel, cached in {where}"
 
 

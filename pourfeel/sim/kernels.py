@@ -952,28 +952,12 @@ _notes: dict[str, str] = {}
 
 
 def _build(name: str) -> tuple[Any, str]:
-    from numba.core import config as nconfig
-
-    from pourfeel.estimators.jit import usable_cache_dir
+    from pourfeel.estimators.jit import cache_in_checked_folder
 
     py, sigs = _SIGS[name]
     disp = numba.njit(cache=False, nogil=True, boundscheck=False, error_model="numpy")(py)
-    where = usable_cache_dir()
-    note = "compiled in memory (cache refused)"
-    if where is not None:
-        # numba's cache=True, pinned to the checked folder whatever NUMBA_CACHE_DIR says (as the
-        # training kernel does)
-        saved = (nconfig.CACHE_DIR, getattr(nconfig, "CACHE_LOCATOR_CLASSES", None))
-        nconfig.CACHE_DIR = str(where)
-        if saved[1] is not None:
-            nconfig.CACHE_LOCATOR_CLASSES = ""
-        try:
-            disp.enable_caching()
-        finally:
-            nconfig.CACHE_DIR = saved[0]
-            if saved[1] is not None:
-                nconfig.CACHE_LOCATOR_CLASSES = saved[1]
-        note = f"cached in {where}"
+    where = cache_in_checked_folder(disp)
+    note = "compiled in memory (cache refused)" if where is None else f"cached in {where}"
     for sig in sigs:
         disp.compile(sig)  # loaded from the cache when it is there, else compiled (and saved)
     return disp, note
