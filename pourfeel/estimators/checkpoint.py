@@ -507,6 +507,28 @@ def _read_weights(path: Path, kind: str, shapes: Mapping[str, tuple[int, ...]],
     return out
 
 
+def open_checkpoint(directory: str | Path) -> tuple[Path, Path, dict[str, Any], _Fields]:
+    """The checks every estimator folder passes first: a folder with both files, a config that is
+    a pourfeel estimator of a readable format version. Returns ``(config path, weights path,
+    config, field checker)``; the caller checks its own fields."""
+    d = Path(directory)
+    if d.exists() and not d.is_dir():
+        raise CheckpointError(f"{d} is a file; valid: a checkpoint folder holding {CONFIG_FILE} and {WEIGHTS_FILE}")
+    cfg_path, w_path = d / CONFIG_FILE, d / WEIGHTS_FILE
+    cfg = _parse_config(cfg_path)
+    if not w_path.exists():  # both files are needed; say so before the config's details
+        _read_file(w_path, WEIGHTS_MAX_BYTES)
+    f = _Fields(cfg_path)
+    if cfg.get("format") != FORMAT:
+        raise CheckpointError(f"{cfg_path}: not a pourfeel estimator (format {_describe(cfg.get('format', _MISSING))}, "
+                              f"expected {FORMAT!r})")
+    version = cfg.get("format_version", _MISSING)
+    if isinstance(version, bool) or not isinstance(version, int) or not 1 <= version <= FORMAT_VERSION:
+        raise CheckpointError(f"{cfg_path}: format version {_describe(version)} is not supported (this pourfeel "
+                              f"reads 1..{FORMAT_VERSION})")
+    return cfg_path, w_path, cfg, f
+
+
 def load_estimator(directory: str | Path, expect_features: Sequence[str] | None = None) -> Estimator:
     """Read an estimator written by :func:`save_estimator`.
 
@@ -524,20 +546,7 @@ def load_estimator(directory: str | Path, expect_features: Sequence[str] | None 
             config, or hold tensors missing, extra, of the wrong shape or dtype, or non-finite.
     """
     d = Path(directory)
-    if d.exists() and not d.is_dir():
-        raise CheckpointError(f"{d} is a file; valid: a checkpoint folder holding {CONFIG_FILE} and {WEIGHTS_FILE}")
-    cfg_path, w_path = d / CONFIG_FILE, d / WEIGHTS_FILE
-    cfg = _parse_config(cfg_path)
-    if not w_path.exists():  # both files are needed; say so before the config's details
-        _read_file(w_path, WEIGHTS_MAX_BYTES)
-    f = _Fields(cfg_path)
-    if cfg.get("format") != FORMAT:
-        raise CheckpointError(f"{cfg_path}: not a pourfeel estimator (format {_describe(cfg.get('format', _MISSING))}, "
-                              f"expected {FORMAT!r})")
-    version = cfg.get("format_version", _MISSING)
-    if isinstance(version, bool) or not isinstance(version, int) or not 1 <= version <= FORMAT_VERSION:
-        raise CheckpointError(f"{cfg_path}: format version {_describe(version)} is not supported (this pourfeel "
-                              f"reads 1..{FORMAT_VERSION})")
+    cfg_path, w_path, cfg, f = open_checkpoint(d)
     f.obj(cfg, "", _TOP_REQUIRED, _TOP_OPTIONAL)
     kind = f.string(cfg["kind"], "kind", KINDS)
     arch = f.params(cfg["architecture"], "architecture", ArchSpec, required=True)

@@ -391,35 +391,9 @@ def load_hybrid(directory: str | Path) -> HybridEstimator:
     Raises:
         CheckpointError: one line naming the file, the field and what would be valid.
     """
-    from pourfeel.estimators.checkpoint import (
-        _MISSING,
-        CONFIG_FILE,
-        FORMAT,
-        FORMAT_VERSION,
-        WEIGHTS_FILE,
-        WEIGHTS_MAX_BYTES,
-        _describe,
-        _Fields,
-        _parse_config,
-        _read_file,
-        _read_weights,
-    )
+    from pourfeel.estimators.checkpoint import _describe, _read_weights, open_checkpoint
 
-    d = Path(directory)
-    if d.exists() and not d.is_dir():
-        raise CheckpointError(f"{d} is a file; valid: a checkpoint folder holding {CONFIG_FILE} and {WEIGHTS_FILE}")
-    cfg_path, w_path = d / CONFIG_FILE, d / WEIGHTS_FILE
-    cfg = _parse_config(cfg_path)
-    if not w_path.exists():
-        _read_file(w_path, WEIGHTS_MAX_BYTES)
-    f = _Fields(cfg_path)
-    if cfg.get("format") != FORMAT:
-        raise CheckpointError(f"{cfg_path}: not a pourfeel estimator (format {_describe(cfg.get('format', _MISSING))}, "
-                              f"expected {FORMAT!r})")
-    version = cfg.get("format_version", _MISSING)
-    if isinstance(version, bool) or not isinstance(version, int) or not 1 <= version <= FORMAT_VERSION:
-        raise CheckpointError(f"{cfg_path}: format version {_describe(version)} is not supported (this pourfeel "
-                              f"reads 1..{FORMAT_VERSION})")
+    cfg_path, w_path, cfg, f = open_checkpoint(directory)
     f.obj(cfg, "", _TOP, ("training",))
     f.string(cfg["kind"], "kind", [KIND])
     arch = f.params(cfg["architecture"], "architecture", HybridArch, required=True)
@@ -452,7 +426,7 @@ def load_hybrid(directory: str | Path) -> HybridEstimator:
     try:
         return HybridEstimator(arch, Normalizer(np.asarray(mean), np.asarray(std)), tensors, float(r_std), info)
     except PourfeelError as exc:
-        raise CheckpointError(f"{d}: {exc}") from None
+        raise CheckpointError(f"{Path(directory)}: {exc}") from None
 
 
 __all__ = ["FEATURES", "KIND", "HybridArch", "HybridEstimator", "HybridTrainConfig", "fit_hybrid", "gather",
