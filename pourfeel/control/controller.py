@@ -551,7 +551,8 @@ class PourController:
                 )
             if self._too_noisy:
                 return self._begin_return(Outcome.FEEDBACK_IMPLAUSIBLE, snapshot, self._too_noisy)
-            self.flow.push(reading.t, v)
+            if self._predictive:
+                self.flow.push(reading.t, v)
             if not self.onset.push(reading.t, v):
                 if self._fast is None:
                     cmd = self._tilt_speed
@@ -568,16 +569,17 @@ class PourController:
                     Outcome.MAX_TILT, snapshot,
                     f"max tilt {math.degrees(self._max_tilt):.1f} deg reached before the target",
                 )
-            self.flow.push(reading.t, v)
-            rate = (tilt - self._tilt_prev) / dt if self._tilt_prev == self._tilt_prev else self.command
-            if self._predictive and self._predict_stop(v, tilt, rate):
-                return self._begin_return(
-                    Outcome.TARGET_REACHED, snapshot,
-                    f"feedback {v:.4f} N + predicted {self.predicted_n:.4f} N still to land >= "
-                    "target - tolerance",
-                )
+            if self._predictive:
+                self.flow.push(reading.t, v)
+                rate = (tilt - self._tilt_prev) / dt if self._tilt_prev == self._tilt_prev else self.command
+                self._tilt_prev = tilt
+                if self._predict_stop(v, tilt, rate):
+                    return self._begin_return(
+                        Outcome.TARGET_REACHED, snapshot,
+                        f"feedback {v:.4f} N + predicted {self.predicted_n:.4f} N still to land >= "
+                        "target - tolerance",
+                    )
 
-        self._tilt_prev = tilt
         # State PID
         ref = self._ref.value(t - self.onset_t)  # type: ignore[union-attr]
         self.reference_n = ref
@@ -616,6 +618,7 @@ class PourController:
         self._ref = Trapezoid(v, self.target_n, self.pour_rate_nps, p.ref_accel_nps2, v0)
         self.onset_t = t
         self.onset_tilt = tilt
+        self._tilt_prev = tilt  # the predictive stop's tilt rate starts here
         self.onset_feedback_n = v
         self.pid.reset()
         self.state = State.PID
