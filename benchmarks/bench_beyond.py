@@ -111,25 +111,14 @@ def calibrate(models_dir, sources, trials: int) -> dict:
 
 
 def weigh(trials: int) -> dict:
-    from pourfeel.control.approach import HeldWeight
-    from pourfeel.sim.world import SimCell, SimRobot, WorldConfig
+    from pourfeel.pour import weigh_at_pour_pose
+    from pourfeel.sim.world import WorldConfig
 
     w = WorldConfig()
     errs = []
     for seed in range(trials):
         fill = (120.0, 200.0, 300.0, 400.0)[seed % 4]
-        cell = SimCell(w, source_ml=fill, seed=seed)
-        cell.go_to_pour_pose()
-        robot = SimRobot(cell)
-        scale = HeldWeight(cell.nominal, w.source_container.empty_mass_kg)
-        for _ in range(20):
-            robot.read()
-            robot.tick()
-        for _ in range(100):  # the paper's 1 s baseline
-            s = robot.read()
-            scale.push(s.q, s.tau.mean(axis=0))
-            robot.tick()
-        errs.append(scale.fill(0.0).volume_m3 * 1e6 - fill)
+        errs.append(weigh_at_pour_pose(w, fill, seed).volume_m3 * 1e6 - fill)
     e = np.array(errs)
     return {"trials": trials, "mean_ml": float(e.mean()), "std_ml": float(e.std()), "max_abs_ml": float(np.abs(e).max())}
 

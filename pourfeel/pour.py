@@ -188,6 +188,24 @@ def held_scale(cell: Any, params: ControllerParams) -> HeldWeight | None:
     return HeldWeight(cell.nominal, cell.config.source_container.empty_mass_kg)
 
 
+def weigh_at_pour_pose(world: WorldConfig, source_ml: float, seed: int = 0, sigma_ml: float = 0.0) -> Any:
+    """The held water as the fast approach weighs it: a cell with ``source_ml`` at the pour pose,
+    the 100 ms windows filled, then 1 s (the paper's baseline) of still samples into
+    :class:`HeldWeight`. Returns its :class:`~pourfeel.control.approach.FillEstimate`."""
+    cell = SimCell(world, source_ml=source_ml, seed=seed)
+    cell.go_to_pour_pose()
+    robot = SimRobot(cell)
+    scale = HeldWeight(cell.nominal, world.source_container.empty_mass_kg)
+    for _ in range(20):
+        robot.read()
+        robot.tick()
+    for _ in range(round(1.0 / cell.dt)):
+        snap = robot.read()
+        scale.push(snap.q, snap.tau.mean(axis=0))
+        robot.tick()
+    return scale.fill(sigma_ml)
+
+
 def cup_model(cell: SimCell, params: ControllerParams) -> CupModel | None:
     """The controller's model of the source cup when its stop or approach needs one."""
     if params.stop == "paper" and params.approach == "paper":

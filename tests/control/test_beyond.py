@@ -15,7 +15,7 @@ from pourfeel.control.feedback import FeedbackReading
 from pourfeel.control.outflow import CupModel
 from pourfeel.control.profiles import Trapezoid
 from pourfeel.errors import ConfigError
-from pourfeel.pour import closed_loop_pour
+from pourfeel.pour import closed_loop_pour, weigh_at_pour_pose
 from pourfeel.robot.base import SensorSnapshot
 from pourfeel.sim.container import Container
 from pourfeel.sim.world import WorldConfig
@@ -237,24 +237,6 @@ def test_controller_params_round_trip_the_new_choices():
 # -- weighing the fill with the arm -------------------------------------------------------
 
 
-def _weigh(world: WorldConfig, fill_ml: float, seed: int = 0):
-    from pourfeel.control.approach import HeldWeight
-    from pourfeel.sim.world import SimCell, SimRobot
-
-    cell = SimCell(world, source_ml=fill_ml, seed=seed)
-    cell.go_to_pour_pose()
-    robot = SimRobot(cell)
-    scale = HeldWeight(cell.nominal, world.source_container.empty_mass_kg)
-    for _ in range(20):
-        robot.read()
-        robot.tick()
-    for _ in range(100):
-        s = robot.read()
-        scale.push(s.q, s.tau.mean(axis=0))
-        robot.tick()
-    return scale.fill(10.0)
-
-
 def test_held_weight_is_the_water_when_the_sensors_are_ideal():
     """The weighing's physics: with error-free torque sensors and the true model equal to the
     nominal one, J^{+T} of the torques less the arm's own load is the cup and its water."""
@@ -264,7 +246,7 @@ def test_held_weight_is_the_water_when_the_sensors_are_ideal():
     ideal = dataclasses.replace(WorldConfig(), torque_sensors=TorqueSensorParams.ideal(),
                                 truth=PerturbationParams(mass_rel_std=0.0, com_std=0.0))
     for fill in (150.0, 300.0):
-        est = _weigh(ideal, fill)
+        est = weigh_at_pour_pose(ideal, fill, sigma_ml=10.0)
         assert est is not None and abs(est.volume_m3 * 1e6 - fill) < 15.0, est
         assert est.sigma_m3 >= 10e-6
 
