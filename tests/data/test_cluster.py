@@ -228,21 +228,29 @@ def test_cli_collect_on_ray_matches_the_pool(tmp_path):
     assert_same_dataset(tmp_path / "pool", tmp_path / "ray", 3)
 
 
+class _Stop(Exception):
+    """Raised by :func:`_stop_at_collect`'s stand-in once it has seen collect's arguments."""
+
+
+def _stop_at_collect(monkeypatch, module) -> dict:
+    """Replace ``module.collect`` with a stand-in that records its keyword arguments and stops."""
+    seen: dict = {}
+
+    def fake_collect(out, params, world, **kw):
+        seen.update(kw)
+        raise _Stop
+
+    monkeypatch.setattr(module, "collect", fake_collect)
+    return seen
+
+
 def test_reproduce_hands_its_campaign_to_ray(monkeypatch, tmp_path):
     """`reproduce --ray` collects on Ray (the same collect, with the target) and nothing else changes."""
     import pourfeel.evaluation.reproduce as rp
     from pourfeel.data.cluster import RayTarget
 
-    seen = {}
-
-    class Stop(Exception):
-        pass
-
-    def fake_collect(out, params, world, **kw):
-        seen.update(kw)
-        raise Stop
-
-    monkeypatch.setattr(rp, "collect", fake_collect)
+    seen = _stop_at_collect(monkeypatch, rp)
+    Stop = _Stop
     target = RayTarget("local", num_cpus=2)
     with pytest.raises(Stop):
         rp.reproduce(tmp_path / "run", quick=True, workers=1, progress=False, ray=target)
@@ -259,16 +267,8 @@ def test_study_hands_each_robots_campaign_to_ray(monkeypatch, tmp_path):
     from pourfeel.evaluation.reproduce import ReproduceSizes
     from pourfeel.study import study_robots
 
-    seen = {}
-
-    class Stop(Exception):
-        pass
-
-    def fake_collect(out, params, world, **kw):
-        seen.update(kw)
-        raise Stop
-
-    monkeypatch.setattr(pc, "collect", fake_collect)
+    seen = _stop_at_collect(monkeypatch, pc)
+    Stop = _Stop
     target = RayTarget("local", num_cpus=2)
     with pytest.raises(Stop):
         study_robots(tmp_path / "s", 1, workers=1, progress=False, ray=target,
