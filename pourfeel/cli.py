@@ -118,6 +118,7 @@ err = Console(stderr=True, soft_wrap=True, highlight=False)  # soft wrap: an err
 WorldOpt = Annotated[Path | None, typer.Option("--world", help="TOML file overriding world parameters.")]
 ArmOpt = Annotated[str | None, typer.Option("--arm", help="Robot arm of the cell: gen3 | fr3 (overrides the world file's [arm] name; default gen3).")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")]
+CampaignRayOpt = Annotated[str | None, typer.Option("--ray", help="Collect the campaign(s) on Ray: auto (a running cluster), local (a new instance here) or HOST:PORT; training and evaluation stay on this machine (--workers). Needs pip install -e \".[ray]\".")]
 StopOpt = Annotated[str, typer.Option("--stop", help="Closed loop: when to stop: paper (the feedback reaches the target) | predictive (the feedback plus the water predicted still to land; beyond the paper).")]
 ApproachOpt = Annotated[str, typer.Option("--approach", help="Closed loop: how to reach the flow onset: paper (slow tilt from upright) | fast (a fast tilt to a margin short of the source's onset angle; beyond the paper).")]
 
@@ -740,7 +741,7 @@ def reproduce(
     workers: Annotated[int | None, typer.Option(help="Worker processes, 1 to 4 per core (default: one per core).")] = None,
     world: WorldOpt = None,
     arm: ArmOpt = None,
-    ray: Annotated[str | None, typer.Option("--ray", help="Collect the campaign on Ray: auto (a running cluster), local (a new instance here) or HOST:PORT; training and evaluation stay on this machine (--workers). Needs pip install -e \".[ray]\".")] = None,
+    ray: CampaignRayOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Everything, one command: collect, train, evaluate offline and in closed loop, write report.md.
@@ -783,7 +784,7 @@ def study_robots_cmd(
     quick: Annotated[bool, typer.Option("--quick", help="reproduce --quick's sizes for every robot.")] = False,
     workers: Annotated[int | None, typer.Option(help="Worker processes, 1 to 4 per core (default: one per core).")] = None,
     out: Annotated[Path, typer.Option(help="Study folder (re-running it skips the finished robots).")] = Path("runs/study-robots"),
-    ray: Annotated[str | None, typer.Option("--ray", help="Collect every robot's campaign on Ray: auto (a running cluster), local (a new instance here) or HOST:PORT; training and evaluation stay on this machine (--workers). Needs pip install -e \".[ray]\".")] = None,
+    ray: CampaignRayOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """For each robot (and grid cell): collect, train, evaluate offline and on table2, novel-locations and
