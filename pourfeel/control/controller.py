@@ -196,8 +196,9 @@ class ControllerParams(Params):
     max_noise_n: float = param(
         0.3, lo=0.001, hi=10.0, unit="N",
         doc="feedback whose std over the hold exceeds this is too noisy to pour by (~30 ml)",
-        source="a broken estimator, not a noisy one: the noisiest working source here (Analytical "
-               "Fz at 10x the torque noise) stays below 0.1 N",
+        source="a broken estimator, not a noisy one: the noisiest working source measured here, "
+               "Analytical Fz at 10x the default torque noise, spreads 0.18-0.21 N over the hold "
+               "(3 pours); hybrid 0.008-0.012 N, Proprioceptive < 0.001 N",
     )
     stop: str = param(
         "paper", choices=("paper", "predictive"),

@@ -27,7 +27,9 @@ from pourfeel.robot.base import WRIST_JOINT, SensorSnapshot
 _NAN = float("nan")
 
 FILTER_ALPHA = 0.2
-"""Level gain of the estimate's alpha-beta filter, per 100 Hz tick."""
+"""Level gain of the estimate's alpha-beta filter, per 100 Hz tick. Chosen by measurement
+(``docs/hybrid.md``): on Table II the filter took the RMSE from 3.71 to 3.60 ml; alpha 0.1 gave
+the same RMSE as 0.2."""
 FILTER_BETA = FILTER_ALPHA**2 / (2.0 - FILTER_ALPHA)
 """Rate gain (the critically damped choice for ``FILTER_ALPHA``): white noise is cut to ~0.4 of its
 rms; a flow rate that changes by 1 N/s^2 (100 ml/s per second) is followed ~0.5 ml behind."""

@@ -66,8 +66,9 @@ class OutflowParams(Params):
     flow_window_s: float = param(
         0.3, lo=0.05, hi=2.0, unit="s",
         doc="window of the least-squares slope of the feedback that measures the outflow",
-        source="30 readings at 100 Hz: a slope noise of ~0.03 N/s on a learned estimate, and "
-               "short against the ~1 s over which the flow changes near the target",
+        source="30 readings at 100 Hz. Measured at rest (the 2 s hold of 3 pours), the slope's "
+               "std is 0.05-0.08 N/s for hybrid and < 0.002 N/s for Proprioceptive, against flows "
+               "of 0.15-0.8 N/s; short against the ~1 s over which the flow changes near the target",
     )
     lag_factor: float = param(
         0.6, lo=-5.0, hi=2.0, unit="1",
