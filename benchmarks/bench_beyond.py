@@ -12,6 +12,9 @@ Modes:
   ``BEYOND_STOP``), chosen on campaign-style pours (campaign seed 777, drawn as the training
   campaign draws its trials; none of the protocols' trials) with the fast approach: Avg / RMSE /
   Std of the paper's stop and of the predictive one.
+* ``--noise``: Analytical Fz pours with the torque sensors' white noise at 1, 4, 6 and 10 times
+  its default (Table II's first fill, 100 ml at 45 ml/s, seeds 0-2): outcome, error, the onset
+  tilt, and the noise the controller measured over the still hold (its limits follow it).
 * ``--weigh``: why the fast approach plans with the stated fill rather than a weighed one. At
   the pour pose the held cup is weighed from the joint torques alone (``J^{+T}`` of the torques
   less the nominal arm's gravity load, the cup and its water removed from the model): the error
@@ -23,11 +26,13 @@ Usage:
   python benchmarks/bench_beyond.py --sensitivity
   python benchmarks/bench_beyond.py --calibrate --models DIR [--trials 16]
   python benchmarks/bench_beyond.py --weigh [--trials 12]
+  python benchmarks/bench_beyond.py --noise
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -110,6 +115,36 @@ def calibrate(models_dir, sources, trials: int) -> dict:
     return out
 
 
+def noise(seeds: int = 3) -> list[dict]:
+    from pourfeel.control.controller import ControllerParams, PourController, run_pour
+    from pourfeel.pour import make_feedback
+    from pourfeel.sim.world import SimCell, SimRobot, WorldConfig
+    from pourfeel.units import ml_to_newton
+
+    base = WorldConfig()
+    rows = []
+    for scale in (1.0, 4.0, 6.0, 10.0):
+        ts = base.torque_sensors
+        w = dataclasses.replace(base, torque_sensors=dataclasses.replace(
+            ts, noise_std_nm=tuple(scale * x for x in ts.noise_std_nm)))
+        for seed in range(seeds):
+            cell = SimCell(w, source_ml=220.0, seed=seed)
+            fb = make_feedback("analytical-fz", cell)
+            ctl = PourController(ControllerParams(), control_period=cell.dt)
+            robot = SimRobot(cell)
+            cell.go_to_pour_pose()
+            for _ in range(20):
+                fb.update(robot.read())
+                robot.tick()
+            tr = run_pour(robot, ctl, fb, ml_to_newton(100.0), pour_rate_nps=ml_to_newton(45.0),
+                          source_n=ml_to_newton(220.0), baseline_s=1.0, pre_tilt_s=2.0)
+            cell.settle_liquid()
+            rows.append({"noise_scale": scale, "seed": seed, "outcome": str(tr.outcome),
+                         "error_ml": cell.totals_ml()["received_ml"] - 100.0,
+                         "onset_tilt_deg": math.degrees(tr.onset_tilt), **ctl.noise})
+    return rows
+
+
 def weigh(trials: int) -> dict:
     from pourfeel.pour import weigh_at_pour_pose
     from pourfeel.sim.world import WorldConfig
@@ -134,6 +169,7 @@ def main() -> None:
     ap.add_argument("--sensitivity", action="store_true")
     ap.add_argument("--weigh", action="store_true")
     ap.add_argument("--calibrate", action="store_true")
+    ap.add_argument("--noise", action="store_true")
     ap.add_argument("--trials", type=int, default=12)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
@@ -142,6 +178,18 @@ def main() -> None:
         print(json.dumps(res, indent=2) if a.json else
               f"held-weight fill error over {res['trials']} trials: mean {res['mean_ml']:+.1f} ml, "
               f"std {res['std_ml']:.1f} ml, worst {res['max_abs_ml']:.1f} ml")
+        return
+    if a.noise:
+        rows = noise()
+        if a.json:
+            print(json.dumps(rows, indent=2))
+            return
+        print("| noise x | seed | outcome | error [ml] | onset [deg] | hold std [N] | rate std [N/s] | limits widened |")
+        print("|---:|---:|:---|---:|---:|---:|---:|:---|")
+        for r in rows:
+            print(f"| {r['noise_scale']:g} | {r['seed']} | {r['outcome']} | {r['error_ml']:+.1f} | "
+                  f"{r['onset_tilt_deg']:.1f} | {r['std_n']:.3f} | {r['rate_std_nps']:.2f} | "
+                  f"{'yes' if r['scaled'] else 'no'} |")
         return
     if a.calibrate:
         res = calibrate(a.models, a.sources.split(",") if a.sources != "ft,analytical-fz" else
