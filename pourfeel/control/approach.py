@@ -171,7 +171,3 @@ class FastApproach:
         v = max(v, self._v_slow)
         self._cmd = v
         return v
-
-    @property
-    def done(self) -> bool:
-        return self._cmd == self._v_slow and self._cmd > 0.0

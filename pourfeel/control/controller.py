@@ -305,7 +305,6 @@ class PourController:
         self.upright = False
         self.predicted_n = _NAN
         self.fast_until = _NAN
-        self.fast_end_t = _NAN
         self.fast_note = ""
         self.fill_m3 = _NAN
         self.noise: dict[str, float] = {}
@@ -555,12 +554,7 @@ class PourController:
             if self._predictive:
                 self.flow.push(reading.t, v)
             if not self.onset.push(reading.t, v):
-                if self._fast is None:
-                    cmd = self._tilt_speed
-                else:
-                    cmd = self._fast.command(tilt)
-                    if tilt >= self.fast_until and self.fast_end_t != self.fast_end_t:
-                        self.fast_end_t = t
+                cmd = self._tilt_speed if self._fast is None else self._fast.command(tilt)
                 self.command = cmd
                 return cmd
             self._begin_pid(t, tilt, v)
