@@ -455,13 +455,12 @@ class LearnedFeedback:
         return FeedbackReading(t, v, math.isfinite(v))
 
 
-_BUTTERWORTH_A1 = {1: 1.0, 2: math.sqrt(2.0), 3: 2.0, 4: 2.6131259}
-"""Coefficient of s in the normalised Butterworth polynomial of each order: its DC group delay
-is ``a1 / omega_c`` (order 4: 2.6131)."""
-
-
 def plate_delay_s(cutoff_hz: float, order: int) -> float:
     """Lag of an F/T plate reading behind the water leaving the lip [s]: the low-pass's group
     delay at low frequency. The fall itself hides nothing: a stream that falls for ``t_f`` lands
-    with speed ``g t_f``, and its impact on the plate weighs ``m_dot t_f``, the water in flight."""
-    return _BUTTERWORTH_A1[order] / (2.0 * math.pi * cutoff_hz)
+    with speed ``g t_f``, and its impact on the plate weighs ``m_dot t_f``, the water in flight.
+
+    A Butterworth low-pass of order ``n`` delays low frequencies by ``a1 / omega_c``, ``a1 =
+    1 / sin(pi / 2n)`` being the coefficient of ``s`` in its normalised polynomial (1, sqrt 2, 2,
+    2.613 for orders 1-4)."""
+    return 1.0 / math.sin(math.pi / (2 * order)) / (2.0 * math.pi * cutoff_hz)
