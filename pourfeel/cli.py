@@ -624,6 +624,7 @@ def train(
     epochs: Annotated[int, typer.Option(help="Training epochs (paper: 2000).")] = 2000,
     seed: Annotated[int, typer.Option(help="Seed of the split, initialisation and shuffling.")] = 0,
     arm: Annotated[str | None, typer.Option("--arm", help="gen3 | fr3: the arm the dataset must come from (default: the dataset's own; fr3 data trains proprioceptive only).")] = None,
+    workers: Annotated[int, typer.Option(help="Estimators trained at once, one process and one core each, 1 to 4 per core (the same weights as one after another).")] = 1,
     as_json: JsonOpt = False,
 ) -> None:
     """Train the paper's estimators (split by trial 210/20/20, Adam, step decay) and the hybrid one on a dataset."""
@@ -648,11 +649,15 @@ def train(
         lo, hi, _ = _param_range(TrainConfig, "epochs")
         _integer("--epochs", epochs, int(lo if lo is not None else 1), int(hi if hi is not None else 10**7))
         _seed("--seed", seed)
+        from pourfeel.evaluation.runner import check_workers
+
+        check_workers(workers, "--workers")
         if out.absolute() == data.absolute() or data.absolute() in out.absolute().parents:
             raise PourfeelError(f"--out {out} is inside the dataset folder --data {data}; the models would "
                                 "become foreign files of the dataset: give another folder")
         check_output_dir(out, option="--out", folders=kinds)
-        summary = train_all(data, out, kinds, epochs=epochs, seed=seed, progress=not as_json, arm=arm)
+        summary = train_all(data, out, kinds, epochs=epochs, seed=seed, progress=not as_json, arm=arm,
+                            workers=workers)
     except PourfeelError as exc:
         _fail(exc, as_json)
     except OSError as exc:

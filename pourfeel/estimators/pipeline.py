@@ -42,8 +42,10 @@ def kinds_for_arm(arm: str) -> tuple[str, ...]:
 
 def train_all(data: str | Path, out: str | Path, kinds: Sequence[str] = KINDS, *, epochs: int = 2000,
               seed: int = 0, config: TrainConfig | None = None, progress: bool = True,
-              arm: str | None = None) -> dict[str, Any]:
+              arm: str | None = None, workers: int = 1) -> dict[str, Any]:
     """Train ``kinds`` on the dataset at ``data``; write checkpoints under ``out``.
+
+    ``workers``: the paper's estimators trained at once, one process each (the same weights).
 
     Returns a JSON-ready summary per estimator (best epoch, validation loss [N^2], seconds,
     rows, whether an existing checkpoint was reused).
@@ -72,7 +74,7 @@ def train_all(data: str | Path, out: str | Path, kinds: Sequence[str] = KINDS, *
     paper = [k for k in kinds if k in PAPER_KINDS]
     summary: dict[str, Any] = {}
     if paper:
-        _, summary = train_models(data, out, epochs, seed, cfg, workers=1, progress=progress, kinds=paper)
+        _, summary = train_models(data, out, epochs, seed, cfg, workers=workers, progress=progress, kinds=paper)
     if "hybrid" in kinds:
         summary["hybrid"] = train_hybrid_into(data, out, seed)
     return {"dataset": str(data), "models": str(out), "arm": data_arm,

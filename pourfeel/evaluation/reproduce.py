@@ -162,8 +162,9 @@ def train_models(dataset_dir: str | Path, model_dir: str | Path, epochs: int, se
     smaller run in a folder that holds a larger campaign trains on its own share.
 
     A saved estimator is reused when its recorded training config, seed and dataset fingerprint
-    equal this run's. With ``workers >= 4`` the kinds train side by side in processes, two cores
-    each (each reads the dataset itself); the weights are the same as in one process.
+    equal this run's. With ``workers >= 2`` the kinds train side by side in up to ``workers``
+    processes, one core each (each reads the dataset itself, the slowest kinds first); the
+    weights are the same as in one process.
     """
     from pourfeel.estimators.checkpoint import load_estimator, save_estimator
     from pourfeel.estimators.features import feature_names
@@ -196,9 +197,11 @@ def train_models(dataset_dir: str | Path, model_dir: str | Path, epochs: int, se
             models[kind] = est
             reused.add(kind)
     todo = [k for k in kinds if k not in models]
-    # a trainer keeps two cores busy (compute + the shuffling thread); side-by-side trainers on
-    # fewer than two cores each are slower than one after the other (measured on 2 cores)
-    parallel = min(workers // 2, len(todo))
+    # the compiled step runs on one core (the next epoch's permutation is drawn on a thread that
+    # is idle nearly all the time), so trainers side by side scale with the cores: on 2 cores,
+    # tactile and multimodal together took 9.3 and 9.9 s against 9.6 and 9.4 s alone
+    # (benchmarks/bench_training.py --epochs 300, two processes at once)
+    parallel = min(workers, len(todo))
     if parallel >= 2:
         ctx = multiprocessing.get_context("spawn")
         prog, task = _bar(progress, f"training {', '.join(todo)}", len(todo))

@@ -70,6 +70,23 @@ def test_trained_models_are_reused(run):
     assert all(np.array_equal(est.weights[k], saved.weights[k]) for k in saved.weights)
 
 
+def test_side_by_side_training_gives_the_same_weights(run, tmp_path):
+    """Two worker processes train two kinds at once; each kind's weights equal one process's."""
+    out, _ = run
+    kinds = ("proprioceptive", "tactile")
+    one, _ = rp.train_models(out / "dataset", tmp_path / "one", epochs=3, seed=1, progress=False,
+                             kinds=kinds, workers=1)
+    two, summary = rp.train_models(out / "dataset", tmp_path / "two", epochs=3, seed=1, progress=False,
+                                   kinds=kinds, workers=2)
+    assert set(two) == set(kinds) and not any(v["reused"] for v in summary.values())
+    for k in kinds:
+        assert (tmp_path / "two" / k / "model.safetensors").is_file()
+        assert one[k].weights.keys() == two[k].weights.keys()
+        for name in one[k].weights:
+            assert np.array_equal(one[k].weights[name], two[k].weights[name]), (k, name)
+        assert one[k].info["best_epoch"] == two[k].info["best_epoch"]
+
+
 def test_sizes_validated():
     assert (rp.QUICK.trials, rp.QUICK.epochs, rp.QUICK.table2_trials, rp.QUICK.novel_trials) == (24, 100, 4, 2)
     assert (rp.FULL.trials, rp.FULL.epochs) == (250, 2000)

@@ -505,6 +505,7 @@ def test_usage_errors_are_one_line_and_json_with_json():
     (["collect", "--out", "x", "--workers", "0"], ["--workers", "1 .."]),
     (["collect", "--out", "x", "--trials", "0"], ["--trials", "1 .."]),
     (["train", "--data", "x", "--out", "y", "--epochs", "0"], ["--epochs"]),
+    (["train", "--data", "x", "--out", "y", "--workers", "0"], ["--workers", "1 .."]),
     (["evaluate", "--sources", "tactile"], ["--models"]),
     (["train", "--data", "ds", "--out", "ds"], ["--out", "dataset folder"]),
     (["train", "--data", "ds", "--out", "ds/models"], ["--out", "dataset folder"]),
