@@ -232,7 +232,7 @@ def run_robot(robot_dir: str | Path, world: Any, cell: Cell, sizes: ReproduceSiz
     from pourfeel.data.dataset import Dataset
     from pourfeel.evaluation.protocols import load_protocol
     from pourfeel.evaluation.reproduce import arm_kinds, offline_evaluation, train_models
-    from pourfeel.evaluation.runner import DEFAULT_SOURCES, evaluate, subset
+    from pourfeel.evaluation.runner import DEFAULT_SOURCES, evaluate, evaluation_pool, subset
     from pourfeel.sim.population import robot_values
     from pourfeel.sim.scene import GRASP_NAMES, LOCATION_NAMES
 
@@ -264,13 +264,14 @@ def run_robot(robot_dir: str | Path, world: Any, cell: Cell, sizes: ReproduceSiz
     offline = offline_evaluation(ds, models)
     timings["offline"] = time.perf_counter() - t0
     evals: dict[str, Any] = {}
-    for name in PROTOCOLS:
-        proto = load_protocol(name, LOCATION_NAMES, GRASP_NAMES)
-        proto = subset(proto, sizes.table2_trials) if name == "table2" else subset(proto, sizes.novel_trials,
-                                                                                    spread=True)
-        t0 = time.perf_counter()
-        evals[name] = evaluate(models, proto, world, srcs, seed, progress, workers=workers)
-        timings[f"evaluate {name}"] = time.perf_counter() - t0
+    with evaluation_pool(world, models, workers) as pool:  # its workers start once for the three
+        for name in PROTOCOLS:
+            proto = load_protocol(name, LOCATION_NAMES, GRASP_NAMES)
+            proto = subset(proto, sizes.table2_trials) if name == "table2" else subset(proto, sizes.novel_trials,
+                                                                                        spread=True)
+            t0 = time.perf_counter()
+            evals[name] = evaluate(models, proto, world, srcs, seed, progress, workers=workers, pool=pool)
+            timings[f"evaluate {name}"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_all
     atomic_write_json(root / EVALUATIONS_FILE, json_safe({n: ev.to_json() for n, ev in evals.items()}))
     doc = {

@@ -47,6 +47,7 @@ from pourfeel.evaluation.runner import (
     check_workers,
     default_workers,
     evaluate,
+    evaluation_pool,
     subset,
 )
 from pourfeel.outputs import atomic_write_json, check_output_dir
@@ -384,17 +385,18 @@ def reproduce(
 
     # 4. closed loop on the paper's protocols
     evals: dict[str, EvaluationResult] = {}
-    for name in BUILTIN:
-        proto = load_protocol(name, LOCATION_NAMES, GRASP_NAMES)
-        proto = subset(proto, sz.table2_trials) if name == "table2" else subset(proto, sz.novel_trials, spread=True)
-        te = time.perf_counter()
-        evals[name] = evaluate(models, proto, world, sources, seed, progress, workers=n_workers)
-        timings[f"evaluate {name}"] = time.perf_counter() - te
-        t_fig = time.perf_counter()
-        key = f"errors_{name}"
-        F.plot_trial_errors(evals[name], root / FIGURES[key][0])
-        figs[key] = FIGURES[key][0]
-        timings["figures"] += time.perf_counter() - t_fig
+    with evaluation_pool(world, models, n_workers) as pool:  # its workers start once for the three
+        for name in BUILTIN:
+            proto = load_protocol(name, LOCATION_NAMES, GRASP_NAMES)
+            proto = subset(proto, sz.table2_trials) if name == "table2" else subset(proto, sz.novel_trials, spread=True)
+            te = time.perf_counter()
+            evals[name] = evaluate(models, proto, world, sources, seed, progress, workers=n_workers, pool=pool)
+            timings[f"evaluate {name}"] = time.perf_counter() - te
+            t_fig = time.perf_counter()
+            key = f"errors_{name}"
+            F.plot_trial_errors(evals[name], root / FIGURES[key][0])
+            figs[key] = FIGURES[key][0]
+            timings["figures"] += time.perf_counter() - t_fig
 
     # 5. beyond the paper: the hybrid source, and the paper's controller next to the new one
     te = time.perf_counter()
@@ -495,7 +497,6 @@ def beyond_the_paper(models: Mapping[str, Any], world: WorldConfig, paper_evals:
     {"paper": evaluation JSON, "new": evaluation JSON}}}``; every trial carries ``error_ml`` and
     ``duration_s`` (tilt start to upright).
     """
-    from pourfeel.control.controller import ControllerParams
     from pourfeel.pour import LEARNED, feedbacks_for
 
     usable = feedbacks_for(world)
@@ -504,27 +505,39 @@ def beyond_the_paper(models: Mapping[str, Any], world: WorldConfig, paper_evals:
     out: dict[str, Any] = {"controller": {"paper": {"stop": "paper", "approach": "paper"},
                                           "new": {"approach": BEYOND_APPROACH, "stop": stops}},
                            "sources": srcs, "protocols": {}}
-    for name in (*BUILTIN, *EXTRA):
-        proto = load_protocol(name, LOCATION_NAMES, GRASP_NAMES)
-        proto = subset(proto, sz.table2_trials) if name == "table2" else subset(proto, sz.novel_trials, spread=True)
-        done = paper_evals.get(name)
-        reuse = [s for s in srcs if done is not None and s in done.sources]
-        todo = [s for s in srcs if s not in reuse]
-        paper = evaluate(models, proto, world, todo, seed, progress, workers=workers) if todo else None
-        by_source = {s: (done.sources[s] if s in reuse else paper.sources[s]) for s in srcs  # type: ignore[union-attr]
-                     if s in reuse or (paper is not None and s in paper.sources)}
-        paper_res = EvaluationResult(proto.name, by_source, trial_names=tuple(t.name for t in proto.trials),
-                                     seed=seed, wall_s=(paper.wall_s if paper else 0.0), workers=workers)
-        parts: dict[str, Any] = {}
-        wall = 0.0
-        for rule in dict.fromkeys(stops.values()):
-            group = [s for s in srcs if stops[s] == rule]
-            ev = evaluate(models, proto, world, group, seed, progress, workers=workers,
-                          controller=ControllerParams(stop=rule, approach=BEYOND_APPROACH))
-            parts.update(ev.sources)
-            wall += ev.wall_s
-        new = EvaluationResult(proto.name, {s: parts[s] for s in srcs if s in parts},
-                               trial_names=tuple(t.name for t in proto.trials), seed=seed, wall_s=wall,
-                               workers=workers, stop="per source", approach=BEYOND_APPROACH)
-        out["protocols"][name] = {"paper": paper_res.to_json(), "new": new.to_json()}
+    used = {k: models[k] for k in models if k in srcs}  # the learned sources of this section
+    with evaluation_pool(world, used, workers) as pool:  # its workers start once for every call below
+        for name in (*BUILTIN, *EXTRA):
+            out["protocols"][name] = _beyond_protocol(name, used, world, paper_evals, srcs, stops, sz, seed,
+                                                      progress, workers, pool)
     return out
+
+
+def _beyond_protocol(name: str, models: Mapping[str, Any], world: WorldConfig,
+                     paper_evals: Mapping[str, EvaluationResult], srcs: Sequence[str], stops: Mapping[str, str],
+                     sz: ReproduceSizes, seed: int, progress: bool, workers: int, pool: Any) -> dict[str, Any]:
+    """One protocol of :func:`beyond_the_paper`: ``{"paper": ..., "new": ...}``."""
+    from pourfeel.control.controller import ControllerParams
+
+    proto = load_protocol(name, LOCATION_NAMES, GRASP_NAMES)
+    proto = subset(proto, sz.table2_trials) if name == "table2" else subset(proto, sz.novel_trials, spread=True)
+    done = paper_evals.get(name)
+    reuse = [s for s in srcs if done is not None and s in done.sources]
+    todo = [s for s in srcs if s not in reuse]
+    paper = evaluate(models, proto, world, todo, seed, progress, workers=workers, pool=pool) if todo else None
+    by_source = {s: (done.sources[s] if s in reuse else paper.sources[s]) for s in srcs  # type: ignore[union-attr]
+                 if s in reuse or (paper is not None and s in paper.sources)}
+    paper_res = EvaluationResult(proto.name, by_source, trial_names=tuple(t.name for t in proto.trials),
+                                 seed=seed, wall_s=(paper.wall_s if paper else 0.0), workers=workers)
+    parts: dict[str, Any] = {}
+    wall = 0.0
+    for rule in dict.fromkeys(stops.values()):
+        group = [s for s in srcs if stops[s] == rule]
+        ev = evaluate(models, proto, world, group, seed, progress, workers=workers, pool=pool,
+                      controller=ControllerParams(stop=rule, approach=BEYOND_APPROACH))
+        parts.update(ev.sources)
+        wall += ev.wall_s
+    new = EvaluationResult(proto.name, {s: parts[s] for s in srcs if s in parts},
+                           trial_names=tuple(t.name for t in proto.trials), seed=seed, wall_s=wall,
+                           workers=workers, stop="per source", approach=BEYOND_APPROACH)
+    return {"paper": paper_res.to_json(), "new": new.to_json()}

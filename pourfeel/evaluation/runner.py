@@ -348,6 +348,55 @@ def _pool_task(trial: ProtocolTrial, index: int, source: str) -> tuple[str, Tria
                              _W.get("live"))
 
 
+def _init_shared_worker(world: WorldConfig, models: Mapping[str, Any] | None) -> None:
+    _W.update(world=world, models=models)
+
+
+def _shared_task(trial: ProtocolTrial, index: int, source: str, seed: int,
+                 controller: ControllerParams | None) -> tuple[str, TrialOutcome]:
+    return source, run_trial(trial, index, source, _W["world"], _W["models"], seed, controller)
+
+
+class EvaluationPool:
+    """Worker processes kept for several :func:`evaluate` calls on one world and one set of models.
+
+    A pool's workers start once (each imports the simulator and torch and receives the models),
+    where every :func:`evaluate` call would otherwise start its own: the reproduction makes
+    about twenty such calls. The seed and the controller travel with each pour, so a call on the
+    pool gives the same results as one without it. Make one with :func:`evaluation_pool`.
+    """
+
+    def __init__(self, executor: ProcessPoolExecutor, world: WorldConfig,
+                 models: Mapping[str, Any] | None, workers: int):
+        self.executor, self.world, self.workers = executor, world, workers
+        self.models: dict[str, Any] = dict(models or {})
+
+    def check(self, world: WorldConfig, used: Mapping[str, Any] | None) -> None:
+        """Raise ValueError unless this pool's workers hold ``world`` and the models ``used``."""
+        if world is not self.world and world != self.world:
+            raise ValueError("the evaluation pool was started for another world")
+        for kind, est in (used or {}).items():
+            if self.models.get(kind) is not est:
+                raise ValueError(f"the evaluation pool's workers do not hold this {kind} estimator")
+
+
+@contextlib.contextmanager
+def evaluation_pool(world: WorldConfig | None, models: Mapping[str, Any] | None, workers: int):
+    """An :class:`EvaluationPool` of ``workers`` processes for ``world`` (default world if None)
+    and ``models``, closed on exit; ``None`` for one worker (:func:`evaluate` then pours in
+    this process)."""
+    check_workers(workers)
+    if workers == 1:
+        yield None
+        return
+    world = world or WorldConfig()
+    # spawn: safe next to threads (Rich's refresh thread, BLAS pools) that fork can deadlock on
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_shared_worker,
+                             initargs=(world, dict(models) if models else None)) as ex:
+        yield EvaluationPool(ex, world, models, workers)
+
+
 def _check_sources(sources: Sequence[str]) -> tuple[str, ...]:
     if isinstance(sources, str):
         sources = (sources,)
@@ -373,6 +422,7 @@ def evaluate(
     trial_runner: Any = None,
     controller: ControllerParams | None = None,
     live: Any = None,
+    pool: EvaluationPool | None = None,
 ) -> EvaluationResult:
     """Pour every trial of ``protocol`` with every feedback source in ``sources``.
 
@@ -395,6 +445,9 @@ def evaluate(
             ``approach`` ``paper``); e.g. ``ControllerParams(stop="predictive", approach="fast")``.
         live: a :class:`~pourfeel.live.LiveTarget`: every simulated pour is streamed there too,
             each in its own recording (from the worker process that pours it).
+        pool: an :class:`EvaluationPool` for this world and these models, whose workers pour
+            instead of a pool started for this call (``workers`` is then the pool's); not
+            with ``trial_runner`` or ``live``, which keep their own way of pouring.
 
     Returns:
         An :class:`EvaluationResult`; ``.to_json()`` is the ``metrics.json`` layout.
@@ -419,6 +472,11 @@ def evaluate(
     used = {k: models[k] for k in (models or {}) if k in run_srcs} or None  # reads only these
     tasks = [(t, i, s) for i, t in enumerate(protocol.trials) for s in run_srcs]
     results: dict[str, dict[int, TrialOutcome]] = {s: {} for s in run_srcs}
+    if pool is not None:
+        if trial_runner is not None or live is not None:
+            raise ValueError("an evaluation pool pours simulated trials only: not with trial_runner or live")
+        pool.check(world, used)
+        workers = pool.workers
     t0 = time.perf_counter()
     n_workers = 1 if trial_runner is not None else max(1, min(workers, len(tasks)))
     one = trial_runner or functools.partial(run_trial, controller=controller, live=live)
@@ -437,7 +495,19 @@ def evaluate(
         task_id = prog.add_task(f"evaluating {protocol.name}", total=len(tasks))
         prog.start()
     try:
-        if n_workers == 1:
+        if pool is not None and n_workers > 1:
+            futs = [pool.executor.submit(_shared_task, t, i, s, seed, controller) for t, i, s in tasks]
+            try:
+                for f in as_completed(futs):
+                    s, out = f.result()
+                    results[s][out.index] = out
+                    if prog is not None:
+                        prog.update(task_id, advance=1)
+            except BaseException:
+                for f in futs:  # the pool outlives this call: drop its pours not yet started
+                    f.cancel()
+                raise
+        elif n_workers == 1:
             for t, i, s in tasks:
                 results[s][i] = one(t, i, s, world, used, seed)
                 if prog is not None:

@@ -93,6 +93,32 @@ def test_worker_count_does_not_change_results(protocol, result):
         assert par.sources[src].trials[0].error_ml == result.sources[src].trials[0].error_ml
 
 
+def test_a_shared_pool_gives_the_same_results_across_calls(protocol, result):
+    """One pool's workers serve several calls (other seeds and controllers travel with each pour)."""
+    from pourfeel.control.controller import ControllerParams
+    from pourfeel.evaluation.runner import evaluation_pool
+
+    one = subset(protocol, 1)
+    fast = ControllerParams(stop="predictive", approach="fast")
+    alone = evaluate(None, one, sources=("ft",), seed=4, progress=False, controller=fast)
+    world = WorldConfig()
+    with evaluation_pool(world, None, 2) as pool:
+        first = evaluate(None, one, world, sources=("ft", "analytical-fz"), seed=3, progress=False, pool=pool)
+        second = evaluate(None, one, world, sources=("ft", "analytical-fz"), seed=4, progress=False, pool=pool,
+                          controller=fast)
+        with pytest.raises(ValueError, match="another world"):
+            evaluate(None, one, WorldConfig(truth_seed=8), sources=("ft",), progress=False, pool=pool)
+    assert first.workers == second.workers == 2
+    for src in ("ft", "analytical-fz"):
+        assert first.sources[src].trials[0].error_ml == result.sources[src].trials[0].error_ml
+    assert second.stop == "predictive" and second.approach == "fast"
+    assert second.sources["ft"].trials[0].error_ml == alone.sources["ft"].trials[0].error_ml
+    assert second.sources["ft"].trials[0].seed == trial_seed(4, 0)
+    assert second.sources["ft"].trials[0].error_ml != first.sources["ft"].trials[0].error_ml
+    with evaluation_pool(world, None, 1) as none:  # one worker: the calls pour in this process
+        assert none is None
+
+
 def _outcome(name: str, err: float | None, all_poured: bool = False) -> TrialOutcome:
     return TrialOutcome(name, 0, err, all_poured, "target_reached" if err is not None else "error",
                         0.0, None, 100.0, 200.0, None, 0.0, 0)
