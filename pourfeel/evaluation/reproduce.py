@@ -154,7 +154,7 @@ def _train_one(dataset_dir: str, kind: str, cfg_json: dict[str, Any], seed: int,
 
 def train_models(dataset_dir: str | Path, model_dir: str | Path, epochs: int, seed: int = 0,
                  train_config: Any = None, workers: int = 1, progress: bool = True,
-                 trials: int | None = None, kinds: Sequence[str] = KINDS,
+                 trials: int | None = None, kinds: Sequence[str] = KINDS, hybrid: Any = None,
                  ) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
     """Train (or reuse) the estimators ``kinds`` (default all three); return ``(models,
     training summary per kind)``.
@@ -166,9 +166,16 @@ def train_models(dataset_dir: str | Path, model_dir: str | Path, epochs: int, se
     equal this run's. With ``workers >= 2`` the kinds train side by side in up to ``workers``
     processes, one core each (each reads the dataset itself, the slowest kinds first); the
     weights are the same as in one process.
+
+    ``hybrid``: a :class:`~pourfeel.estimators.hybrid.HybridTrainConfig`: the hybrid source's
+    correction is trained (or reused) too, last, in the same processes; it comes back as
+    ``models["hybrid"]`` and ``summary["hybrid"]``
+    (:func:`~pourfeel.estimators.pipeline.train_hybrid_into`'s summary).
     """
     from pourfeel.estimators.checkpoint import load_estimator, save_estimator
     from pourfeel.estimators.features import feature_names
+    from pourfeel.estimators.hybrid import load_hybrid
+    from pourfeel.estimators.pipeline import train_hybrid_into
     from pourfeel.estimators.training import TrainConfig, train_estimator
 
     ds = Dataset.open(dataset_dir)
@@ -198,24 +205,31 @@ def train_models(dataset_dir: str | Path, model_dir: str | Path, epochs: int, se
             models[kind] = est
             reused.add(kind)
     todo = [k for k in kinds if k not in models]
-    # the compiled step runs on one core (the next epoch's permutation is drawn on a thread that
-    # is idle nearly all the time), so trainers side by side scale with the cores: on 2 cores,
-    # tactile and multimodal together took 9.3 and 9.9 s against 9.6 and 9.4 s alone
-    # (benchmarks/bench_training.py --epochs 300, two processes at once)
-    parallel = min(workers, len(todo))
+    # The compiled step runs on one core (the next epoch's permutation is drawn on a thread that
+    # is idle nearly all the time), so trainers side by side finish sooner than one after the
+    # other, though each runs slower beside another (on the 2 cores here, 1.3-1.4x its time alone
+    # on a full campaign; the 8-robot study's training per robot went from 108-150 s to 91-129 s).
+    jobs = len(todo) + (hybrid is not None)
+    parallel = min(workers, jobs) if todo else 0
+    hybrid_summary = None
     if parallel >= 2:
         ctx = multiprocessing.get_context("spawn")
-        prog, task = _bar(progress, f"training {', '.join(todo)}", len(todo))
+        names = [*todo, *(["hybrid"] if hybrid is not None else [])]
+        prog, task = _bar(progress, f"training {', '.join(names)}", jobs)
         try:
             with ProcessPoolExecutor(parallel, mp_context=ctx) as pool:
-                # the slowest (tactile kinds) first, so the pool's tail is short
+                # the slowest (tactile kinds) first and the short hybrid last, so the tail is short
                 order = sorted(todo, key=lambda k: -len(feature_names(k)))
                 futs = [pool.submit(_train_one, str(ds.root), k, cfg_json, seed, fp, str(mdir), indices)
                         for k in order]
+                if hybrid is not None:
+                    futs.append(pool.submit(train_hybrid_into, str(ds.root), str(mdir), seed, hybrid))
                 for f in futs:
                     f.result()
                     if prog is not None:
                         prog.update(task, advance=1)
+                if hybrid is not None:
+                    hybrid_summary = futs[-1].result()
         finally:
             if prog is not None:
                 prog.stop()
@@ -243,6 +257,9 @@ def train_models(dataset_dir: str | Path, model_dir: str | Path, epochs: int, se
                       ("best_epoch", "val_loss_n2", "final_train_loss_n2", "rows", "dropped_rows",
                        "train_seconds", "seed", "dataset_fingerprint", "train_config")},
                    "reused": k in reused} for k in kinds}
+    if hybrid is not None:
+        summary["hybrid"] = hybrid_summary or train_hybrid_into(ds.root, mdir, seed, hybrid)
+        models["hybrid"] = load_hybrid(mdir / "hybrid")
     return models, summary
 
 
@@ -366,8 +383,12 @@ def reproduce(
 
     # 2. the three estimators (reused when unchanged)
     t0 = time.perf_counter()
+    # the hybrid source (beyond the paper) trains in the same processes, in the others' slack
     models, training = train_models(ds.root, root / "models", sz.epochs, seed, train_config,
-                                    workers=n_workers, progress=progress, trials=sz.trials, kinds=kinds)
+                                    workers=n_workers, progress=progress, trials=sz.trials, kinds=kinds,
+                                    hybrid=_hybrid_config(sz))
+    beyond_models = {"hybrid": models.pop("hybrid")}
+    hybrid_training = {"hybrid": training.pop("hybrid")}
     timings["train"] = time.perf_counter() - t0
     cfg_json = training[kinds[0]]["train_config"]
 
@@ -400,7 +421,6 @@ def reproduce(
 
     # 5. beyond the paper: the hybrid source, and the paper's controller next to the new one
     te = time.perf_counter()
-    beyond_models, hybrid_training = _train_hybrid(ds, root / "models", sz, seed)
     beyond = beyond_the_paper({**models, **beyond_models}, world, evals, sz, seed, progress, n_workers)
     beyond["training"] = hybrid_training
     timings["beyond the paper"] = time.perf_counter() - te
@@ -458,16 +478,13 @@ def reproduce(
     return metrics
 
 
-def _train_hybrid(ds: Dataset, model_dir: Path, sz: ReproduceSizes, seed: int) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The hybrid source (Analytical Fz plus a learned correction, :mod:`pourfeel.estimators.hybrid`)
-    trained on the run's campaign, or reused; not part of the paper's tables."""
-    from pourfeel.estimators.hybrid import HybridTrainConfig, load_hybrid
-    from pourfeel.estimators.pipeline import train_hybrid_into
+def _hybrid_config(sz: ReproduceSizes) -> Any:
+    """The training config of the hybrid source (Analytical Fz plus a learned correction,
+    :mod:`pourfeel.estimators.hybrid`; not part of the paper's tables) for a run of sizes ``sz``."""
+    from pourfeel.estimators.hybrid import HybridTrainConfig
 
     # the paper's regime is 2000 epochs; the hybrid's own is 40: a smaller run scales it the same way
-    cfg = HybridTrainConfig(epochs=max(2, round(HybridTrainConfig().epochs * min(sz.epochs, FULL.epochs) / FULL.epochs)))
-    summary = {"hybrid": train_hybrid_into(ds.root, model_dir, seed, cfg)}
-    return {"hybrid": load_hybrid(model_dir / "hybrid")}, summary
+    return HybridTrainConfig(epochs=max(2, round(HybridTrainConfig().epochs * min(sz.epochs, FULL.epochs) / FULL.epochs)))
 
 
 BEYOND_APPROACH = "fast"

@@ -73,18 +73,25 @@ def test_trained_models_are_reused(run):
 def test_side_by_side_training_gives_the_same_weights(run, tmp_path):
     """Two worker processes train two kinds at once; each kind's weights equal one process's."""
     out, _ = run
+    from pourfeel.estimators.hybrid import HybridTrainConfig
+
     kinds = ("proprioceptive", "tactile")
+    hyb = HybridTrainConfig(epochs=2)
     one, _ = rp.train_models(out / "dataset", tmp_path / "one", epochs=3, seed=1, progress=False,
-                             kinds=kinds, workers=1)
+                             kinds=kinds, workers=1, hybrid=hyb)
     two, summary = rp.train_models(out / "dataset", tmp_path / "two", epochs=3, seed=1, progress=False,
-                                   kinds=kinds, workers=2)
-    assert set(two) == set(kinds) and not any(v["reused"] for v in summary.values())
+                                   kinds=kinds, workers=2, hybrid=hyb)
+    assert set(two) == {*kinds, "hybrid"} and not any(v["reused"] for v in summary.values())
+    assert summary["hybrid"]["hybrid_config"]["epochs"] == 2
     for k in kinds:
         assert (tmp_path / "two" / k / "model.safetensors").is_file()
         assert one[k].weights.keys() == two[k].weights.keys()
         for name in one[k].weights:
             assert np.array_equal(one[k].weights[name], two[k].weights[name]), (k, name)
         assert one[k].info["best_epoch"] == two[k].info["best_epoch"]
+    assert one["hybrid"].weights.keys() == two["hybrid"].weights.keys()
+    for name in one["hybrid"].weights:
+        assert np.array_equal(one["hybrid"].weights[name], two["hybrid"].weights[name]), ("hybrid", name)
 
 
 def test_sizes_validated():
