@@ -1282,5 +1282,224 @@ def mj_function_address(name: str) -> int | None:
     return _MJ_FN[name]
 
 
+
+# ------------------------------------------------------------ the world's physics tick, fused
+
+_T27 = 134217729.0  # 2**27 + 1: Veltkamp's splitting constant
+
+
+def _py_hypot(x: float, y: float) -> float:
+    """``math.hypot(x, y)`` as CPython 3.10 and 3.11 compute it (their ``vector_norm``: scaling by
+    a power of two, Veltkamp splitting, three compensated sums and one correction step), which
+    the C library's ``hypot`` does not reproduce in the last bit. The world checks it against
+    ``math.hypot`` before it uses it (``pourfeel.sim.world``)."""
+    ax = abs(x)
+    ay = abs(y)
+    mx = 0.0
+    if ax > mx:
+        mx = ax
+    if ay > mx:
+        mx = ay
+    if math.isinf(mx):
+        return mx
+    if math.isnan(ax) or math.isnan(ay):
+        return math.nan
+    if mx == 0.0:
+        return mx
+    _, max_e = math.frexp(mx)
+    csum = 1.0
+    frac1 = 0.0
+    if max_e < -1023:  # subnormal: divide by the largest instead of scaling
+        for v in (ax, ay):
+            v = v / mx
+            v = v * v
+            old = csum
+            csum += v
+            frac1 += (old - csum) + v
+        return mx * math.sqrt(csum - 1.0 + frac1)
+    scale = math.ldexp(1.0, -max_e)
+    frac2 = 0.0
+    frac3 = 0.0
+    for v in (ax, ay):
+        v = v * scale
+        t = v * _T27
+        hi = t - (t - v)
+        lo = v - hi
+        v = hi * hi
+        old = csum
+        csum += v
+        frac1 += (old - csum) + v
+        v = 2.0 * hi * lo
+        old = csum
+        csum += v
+        frac2 += (old - csum) + v
+        frac3 += lo * lo
+    h = math.sqrt(csum - 1.0 + (frac1 + frac2 + frac3))
+    t = h * _T27
+    hi = t - (t - h)
+    lo = h - hi
+    v = -hi * hi
+    old = csum
+    csum += v
+    frac1 += (old - csum) + v
+    v = -2.0 * hi * lo
+    old = csum
+    csum += v
+    frac2 += (old - csum) + v
+    v = -lo * lo
+    old = csum
+    csum += v
+    frac3 += (old - csum) + v
+    v = csum - 1.0 + (frac1 + frac2 + frac3)
+    return (h + v / (2.0 * h)) / scale
+
+
+def _py_hypot_many(x: np.ndarray, y: np.ndarray, out: np.ndarray) -> None:
+    """:func:`py_hypot` of each pair (for the world's check against ``math.hypot``)."""
+    for i in range(x.shape[0]):
+        out[i] = _py_hypot_jit(x[i], y[i])
+
+
+def _acos_many(x: np.ndarray, out: np.ndarray) -> None:
+    """``math.acos`` of each element, as compiled code computes it (for the same check)."""
+    for i in range(x.shape[0]):
+        out[i] = math.acos(x[i])
+
+
+def _matvec3_many(R: np.ndarray, f: np.ndarray, out: np.ndarray) -> None:
+    """:func:`world_tick`'s 3 x 3 matrix times 3-vector for each row of ``R`` (k, 9) and ``f``
+    (k, 3) (for the world's check against numpy's ``R @ f``)."""
+    for k in range(R.shape[0]):
+        for i in range(3):
+            out[k, i] = _fma(R[k, 3 * i + 2], f[k, 2], _fma(R[k, 3 * i], f[k, 0], R[k, 3 * i + 1] * f[k, 1]))
+
+
+# World tick state X, constants C and indices I (see world_tick)
+(X_CMD, X_LAGGED, X_OMEGA, X_PREV, X_Q7, X_JW, X_JD, X_THETA, X_DELAY) = range(9)
+"""The wrist command, its lagged value, the limited velocity, the previous tick's, the wrist target,
+the previous ramp's start and delay, the tilt (out), this tick's command delay (in)."""
+X_SIZE = 9
+(C_LAG, C_SIGN, C_VMAX, C_AMAX, C_DT, C_KVKP, C_RIN) = range(7)
+C_SIZE = 7
+(I_WRIST, I_CUPSITE, I_LIPSITE, I_V7, I_LIQBODY, I_CUPBODY, I_JITTER) = range(7)
+I_SIZE = 7
+
+
+def _world_tick(mj_step: int, model: int, data: int, X: np.ndarray, C: np.ndarray, I: np.ndarray,
+                ctrl: np.ndarray, sens: np.ndarray, tau_adr: np.ndarray, sub: np.ndarray, w_sub: np.ndarray,
+                qvel: np.ndarray, site_xmat: np.ndarray, site_xpos: np.ndarray, body_mass: np.ndarray,
+                body_ipos: np.ndarray, body_inertia: np.ndarray, xfrc: np.ndarray, S: np.ndarray, K: np.ndarray,
+                zh: np.ndarray, P: np.ndarray, V: np.ndarray, D: np.ndarray, ret: np.ndarray, weir: np.ndarray,
+                ext: np.ndarray, CT: np.ndarray, load: np.ndarray, impact: np.ndarray, landed: np.ndarray,
+                scratch: np.ndarray, out: np.ndarray) -> None:
+    """``SimCell._physics_tick`` in one call, the same operations in the same order (bit for bit):
+    the wrist command through the servo lag and the speed and acceleration limits (state ``X``,
+    constants ``C``), its ramp over the tick (with the command's delay ``X[X_DELAY]`` [s] when
+    ``I[I_JITTER]``: :func:`pourfeel.sim.world.jittered_ramp`), the physics steps
+    (:func:`substeps`, :func:`substeps_profile`), the tilt and the pour direction from the
+    cup's frame (Python's ``max``/``min``, ``math.acos`` and CPython's ``math.hypot``:
+    :func:`py_hypot`), :func:`liquid_step` (``S`` ... ``out`` its arguments), and the water's
+    mass, centre of mass, inertia and the force it does not carry into the model (the force
+    turned by the cup's frame as OpenBLAS's ``dgemv`` does it on x86-64 with FMA; the world
+    checks that before it uses this). ``X[X_THETA]`` receives the tilt."""
+    dt = C[C_DT]
+    X[X_LAGGED] += C[C_LAG] * (C[C_SIGN] * X[X_CMD] - X[X_LAGGED])
+    vmax = C[C_VMAX]
+    w = X[X_LAGGED]
+    w = w if not -vmax > w else -vmax  # max(w, -vmax)
+    w = vmax if vmax < w else w  # min(., vmax)
+    dw = C[C_AMAX] * dt
+    lo = X[X_OMEGA] - dw
+    hi = X[X_OMEGA] + dw
+    w = lo if lo > w else w
+    w = hi if hi < w else w
+    X[X_OMEGA] = w
+    n = sub.shape[0] - 1
+    w0 = X[X_PREV]
+    X[X_PREV] = w
+    for j in range(sub.shape[1]):
+        sub[0, j] = sub[n, j]
+    h = dt / n
+    kvkp = C[C_KVKP]
+    q7 = X[X_Q7]
+    wrist = I[I_WRIST]
+    if I[I_JITTER]:
+        delay = X[X_DELAY]
+        w_prev = X[X_JW]
+        d_prev = X[X_JD]
+        for k in range(n):
+            t = (k + 1) * h
+            if t < delay:
+                a = (t + dt - d_prev) / dt
+                w_sub[k] = w_prev + (w0 - w_prev) * (a if a < 1.0 else 1.0)
+            else:
+                a = (t - delay) / dt
+                w_sub[k] = w0 + (w - w0) * (a if a < 1.0 else 1.0)
+        X[X_JW] = w0
+        X[X_JD] = delay
+        for k in range(1, n + 1):
+            wk = w_sub[k - 1]
+            q7 += wk * h
+            ctrl[wrist] = q7 + kvkp * wk
+            _call_mj(mj_step, model, data)
+            for j in range(tau_adr.shape[0]):
+                sub[k, j] = sens[tau_adr[j]]
+    else:
+        dwk = (w - w0) / n
+        for k in range(1, n + 1):
+            wk = w0 + dwk * k
+            q7 += wk * h
+            ctrl[wrist] = q7 + kvkp * wk
+            _call_mj(mj_step, model, data)
+            for j in range(tau_adr.shape[0]):
+                sub[k, j] = sens[tau_adr[j]]
+    X[X_Q7] = q7
+    cs = I[I_CUPSITE]
+    zc = site_xmat[cs, 8]
+    cos_t = zc if zc < 1.0 else 1.0  # min(1.0, zc)
+    cos_t = cos_t if cos_t > -1.0 else -1.0  # max(-1.0, .)
+    theta = math.acos(cos_t)
+    px = site_xmat[cs, 4]
+    py = -site_xmat[cs, 1]
+    nx = _py_hypot_jit(px, py)
+    if nx == 0.0:
+        nx = 1.0
+    ls = I[I_LIPSITE]
+    _liquid_step_jit(S, K, zh, P, V, D, ret, weir, ext, CT, dt, theta, C[C_SIGN] * qvel[I[I_V7]],
+                     site_xpos[ls, 0], site_xpos[ls, 1], site_xpos[ls, 2], px / nx, py / nx, load, impact, landed,
+                     scratch, out)
+    X[X_THETA] = theta
+    # the water's load on the cup (SimCell._set_liquid_load)
+    b = I[I_LIQBODY]
+    mass = out[O_MASS]
+    mass = 1e-6 if 1e-6 > mass else mass  # max(mass, 1e-6)
+    body_mass[b] = mass
+    body_ipos[b, 0] = out[O_COMX]
+    body_ipos[b, 1] = out[O_COMY]
+    body_ipos[b, 2] = out[O_COMZ]
+    r = C[C_RIN]
+    ii = 0.25 * mass * r * r
+    body_inertia[b, 0] = ii
+    body_inertia[b, 1] = ii
+    body_inertia[b, 2] = 2 * ii
+    fx, fy, fz = out[O_FX], out[O_FY], out[O_FZ]
+    cb = I[I_CUPBODY]
+    for i in range(3):
+        xfrc[cb, i] = _fma(site_xmat[cs, 3 * i + 2], fz, _fma(site_xmat[cs, 3 * i], fx, site_xmat[cs, 3 * i + 1] * fy))
+
+
+_py_hypot_jit = numba.njit(cache=False, error_model="numpy")(_py_hypot)
+_liquid_step_jit = numba.njit(cache=False, error_model="numpy")(_liquid_step)
+"""Pieces of :func:`world_tick` (compiled into it)."""
+
+_SIGS["world_tick"] = (_world_tick, (nt.void(
+    _i8, _i8, _i8, _A1, _A1, _i8[::1], _A1, _A1, _i8[::1], _A2, _A1, _A1, _A2, _A2, _A1, _A2, _A2, _A2,
+    _A1, _A1, _A1, _A2, _A2, _A3, _A1, _A1, _A2, _A1, _A1, _A1, _A1, _A1, _A1),))
+_SIGS["py_hypot_many"] = (_py_hypot_many, (nt.void(_A1, _A1, _A1),))
+_SIGS["acos_many"] = (_acos_many, (nt.void(_A1, _A1),))
+_SIGS["matvec3_many"] = (_matvec3_many, (nt.void(_A2, _A2, _A2),))
+NAMES = tuple(_SIGS)
+
+
 __all__ = ["BT_K_SIZE", "LOAD_FIELDS", "NAMES", "TORQUE_CROSSTALK", "TORQUE_EXTRA", "TORQUE_HEATING",
            "TORQUE_HYSTERESIS", "TORQUE_STATE", "kernel", "mj_function_address", "notes", "warm_up", "warmup_seconds"]

@@ -599,6 +599,17 @@ class Liquid:
             dx, dy, _ = pour_dir_w.tolist()
         else:
             dx, dy = float(pour_dir_w[0]), float(pour_dir_w[1])
+        n, bufs, received0 = self._begin(dt, receiver)
+        V, D, ret, weir, ext, CT = self._tables
+        load, impact, landed = bufs
+        self._kernel(self._S, self._K, self._zh, self._P, V, D, ret, weir, ext, CT, float(dt), float(theta),
+                     float(theta_rate), lx, ly, lz, dx, dy, load, impact, landed, self._scratch, self._O)
+        return self._finish(dt, n, bufs, received0)
+
+    def _begin(self, dt: float, receiver: ReceiverGeometry) -> tuple[int, tuple, float]:
+        """What a step needs before the compiled step runs: the receiver's constants, a free
+        parcel row, the load sample count and buffers (``(n, (load, impact, landed), received
+        volume before the step)``)."""
         if receiver is not self._K_receiver:
             self._set_receiver(receiver)
         S, P = self._S, self._P
@@ -608,14 +619,14 @@ class Liquid:
         bufs = self._bufs.get(n)
         if bufs is None:
             bufs = self._bufs[n] = (np.zeros(n), np.zeros(n), np.zeros(n))
-        load, impact, landed = bufs
-        out = self._O
-        received0 = S[kernels.L_RECEIVED]
-        V, D, ret, weir, ext, CT = self._tables
-        self._kernel(S, self._K, self._zh, P, V, D, ret, weir, ext, CT, float(dt), float(theta), float(theta_rate),
-                     lx, ly, lz, dx, dy, load, impact, landed, self._scratch, out)
+        return n, bufs, S[kernels.L_RECEIVED]
+
+    def _finish(self, dt: float, n: int, bufs: tuple, received0: float) -> LiquidStep:
+        """The :class:`LiquidStep` of the compiled step just run (its outputs in ``self._O``)."""
+        S = self._S
+        load, impact, _ = bufs
         (dv, v_exit, head, theta_s1, v1, mass, cx, cy, cz, fx, fy, fz, first, was_landed, land_x, land_y, d_rec,
-         d_spill) = out.tolist()
+         d_spill) = self._O.tolist()
         if was_landed:
             receiver_load = load.copy()
             impact_arr = impact.copy()

@@ -264,6 +264,55 @@ class TickInfo:
     first_outflow: bool = False
 
 
+def _x_state(i: int, doc: str) -> property:
+    """A float of the tick's state vector ``SimCell._X`` (what the fused tick reads and writes)."""
+
+    def get(self: SimCell) -> float:
+        return float(self._X[i])
+
+    def set_(self: SimCell, value: float) -> None:
+        self._X[i] = value
+
+    return property(get, set_, doc=doc)
+
+
+_JITTER_BLOCK = 1024
+"""Command delays drawn at once."""
+
+_FUSED_OK: list[bool] = []
+
+
+def _fused_tick_ok() -> bool:
+    """Whether the compiled tick's arithmetic that is not plain IEEE arithmetic reproduces the
+    Python path's here, bit for bit: CPython's ``math.hypot`` (its own algorithm), the C
+    library's ``acos``, and numpy's 3 x 3 matrix-vector product (OpenBLAS). Checked once per
+    process on random inputs."""
+    if not _FUSED_OK:
+        ok = True
+        try:
+            rng = np.random.default_rng(0x5EED)
+            n = 4096
+            x = rng.uniform(-1.0, 1.0, n) * 10.0 ** rng.uniform(-8.0, 0.0, n)
+            y = rng.uniform(-1.0, 1.0, n) * 10.0 ** rng.uniform(-8.0, 0.0, n)
+            x[:4], y[:4] = (0.0, 1.0, 0.0, 1e-310), (0.0, 0.0, -1.0, 3e-312)
+            got = np.empty(n)
+            kernels.kernel("py_hypot_many")(x, y, got)
+            ok = got.tolist() == [math.hypot(a, b) for a, b in zip(x.tolist(), y.tolist(), strict=True)]
+            c = np.concatenate([[-1.0, 1.0, 0.0], rng.uniform(-1.0, 1.0, n)])
+            got = np.empty(c.shape[0])
+            kernels.kernel("acos_many")(c, got)
+            ok = ok and got.tolist() == [math.acos(a) for a in c.tolist()]
+            R = rng.standard_normal((n, 9))
+            f = rng.standard_normal((n, 3)) * 10.0 ** rng.uniform(-4.0, 1.0, (n, 1))
+            got = np.empty((n, 3))
+            kernels.kernel("matvec3_many")(R, f, got)
+            ok = ok and all(np.array_equal(got[k], R[k].reshape(3, 3) @ f[k]) for k in range(n))
+        except Exception:  # noqa: BLE001 - any failure: the Python path
+            ok = False
+        _FUSED_OK.append(bool(ok))
+    return _FUSED_OK[0]
+
+
 class SimCell:
     """One trial in the simulated cell.
 
@@ -282,6 +331,14 @@ class SimCell:
         tactile: simulate the BioTacs (off: snapshots carry no tactile samples, and a pour that
             does not read them runs faster). The other sensors' draws do not depend on it.
     """
+
+    _omega_cmd = _x_state(kernels.X_CMD, "the wrist velocity command [rad/s]")
+    _omega_lagged = _x_state(kernels.X_LAGGED, "the command after the servo lag [rad/s]")
+    _omega = _x_state(kernels.X_OMEGA, "the wrist velocity after the speed and acceleration limits [rad/s]")
+    _omega_prev_tick = _x_state(kernels.X_PREV, "the previous tick's limited velocity [rad/s]")
+    _q7_target = _x_state(kernels.X_Q7, "the wrist's position target [rad]")
+    _jit_w_start = _x_state(kernels.X_JW, "where the previous tick's velocity ramp started [rad/s]")
+    _jit_delay = _x_state(kernels.X_JD, "the previous tick's command delay [s]")
 
     def __init__(self, config: WorldConfig | None = None, source_ml: float = 220.0,
                  location: str | tuple[float, float] = "trained", grasp: str | GraspParams = "trained",
@@ -377,6 +434,8 @@ class SimCell:
         self.fingertips = FingertipGrasp(cell.cup.outer_radius, offset_along_m=dx + (g.offset),
                                          params=cfg.contact)
 
+        # the tick's state (wrist command, servo, ramp) lives in one vector the fused tick updates
+        self._X = np.zeros(kernels.X_SIZE)
         # poses
         self.waypoints = waypoints(cell, self.location_xy, self.grasp_nominal, self._arm_key)
         self.q_upright = self.waypoints["pour"].copy()
@@ -424,6 +483,17 @@ class SimCell:
         self._w_sub = np.zeros(self.nsub)
         self._profile_kernel = (kernels.kernel("substeps_profile")
                                 if self._jitter > 0 and self._mj_step is not None else None)
+        # the delays are drawn a block at a time (the same numbers, in the same order, as one draw a tick)
+        self._jit_buf: list[float] = []
+        self._jit_i = 0
+        self._tick_kernel = kernels.kernel("world_tick") if self._mj_step is not None and _fused_tick_ok() else None
+        self._tick_key: tuple = ()
+        self._tick_args: tuple = ()
+        lag = self._lag
+        self._C = np.array([1.0 if lag <= 0 else 1.0 - math.exp(-self.dt / lag), self._tilt_sign,
+                            *self._wrist_limits, self.dt, self._kv_over_kp, self._inner_radius], dtype=float)
+        self._I = np.array([WRIST_JOINT, self._cup_site, self._lip_site, self._v7, self._liquid_body, self._cup_body,
+                            1 if self._jitter > 0 else 0], dtype=np.int64)
         self._last_snapshot: SensorSnapshot | None = None
         self.onset_tilt_true = math.nan
         self._lip_nominal = _NominalLip(self.nominal)
@@ -481,6 +551,10 @@ class SimCell:
         self._omega_cmd = float(omega)
 
     def _physics_tick(self) -> None:
+        jit = self._jitter > 0
+        if self._tick_kernel is not None and (self._profile_kernel if jit else self._substep_kernel) is not None:
+            self._fused_tick(jit)
+            return
         dt = self.dt
         # servo lag: the command reaches the joint through a first-order lag ...
         lag = self._lag
@@ -503,8 +577,8 @@ class SimCell:
         self._omega_prev_tick = w
         sub = self._tau_sub
         sub[0] = sub[-1]
-        if self._jitter > 0:
-            delay = float(self._r_jit.uniform(0.0, self._jitter))
+        if jit:
+            delay = self._next_delay()
             jittered_ramp(self._w_sub, self._jit_w_start, w0, w, self._jit_delay, delay, dt)
             self._jit_w_start, self._jit_delay = w0, delay
             q7 = self._step_physics(w0, (w - w0) / n, dt / n, self._q7_target, self._w_sub)
@@ -533,6 +607,59 @@ class SimCell:
         if step.first_outflow and not info.first_outflow:
             info.first_outflow = True
             self.onset_tilt_true = theta
+
+    def _next_delay(self) -> float:
+        """This tick's command delay [s], from the block drawn ahead."""
+        i = self._jit_i
+        buf = self._jit_buf
+        if i >= len(buf):
+            buf = self._jit_buf = self._r_jit.uniform(0.0, self._jitter, _JITTER_BLOCK).tolist()
+            i = 0
+        self._jit_i = i + 1
+        return buf[i]
+
+    def _fused_tick(self, jit: bool) -> None:
+        """:meth:`_physics_tick` through the compiled :func:`pourfeel.sim.kernels.world_tick`: the
+        servo, the physics steps, the liquid and its load on the cup in one call."""
+        dt = self.dt
+        lq = self.liquid
+        n, bufs, received0 = lq._begin(dt, self.receiver)
+        P = lq._P
+        if self._tick_key != (id(P), id(bufs)):
+            self._tick_args = self._fused_args(P, bufs)
+            self._tick_key = (id(P), id(bufs))
+        X = self._X
+        if jit:
+            i = self._jit_i
+            buf = self._jit_buf
+            if i >= len(buf):
+                buf = self._jit_buf = self._r_jit.uniform(0.0, self._jitter, _JITTER_BLOCK).tolist()
+                i = 0
+            self._jit_i = i + 1
+            X[kernels.X_DELAY] = buf[i]
+        self._physics_liquid_load(*self._tick_args)
+        self.t += dt
+        self.tick_count += 1
+        step = lq._finish(dt, n, bufs, received0)
+        self._last_liquid = step
+        info = self.info
+        theta = float(X[kernels.X_THETA])
+        info.tilt_true = theta
+        if step.first_outflow and not info.first_outflow:
+            info.first_outflow = True
+            self.onset_tilt_true = theta
+
+    def _physics_liquid_load(self, *args) -> None:
+        """The compiled tick itself (a method of its own, so that a profiler sees it)."""
+        self._tick_kernel(*args)
+
+    def _fused_args(self, P: np.ndarray, bufs: tuple) -> tuple:
+        v, m, lq = self._v, self.model, self.liquid
+        V, D, ret, weir, ext, CT = lq._tables
+        return (self._mj_step, self._m_addr, self._d_addr, self._X, self._C, self._I, v.ctrl, v.sensordata,
+                self._tau_adr, self._tau_sub, self._w_sub, v.qvel, v.site_xmat, v.site_xpos, m.body_mass,
+                m.body_ipos, m.body_inertia, v.xfrc_applied, lq._S, lq._K, lq._zh, P, V, D, ret, weir, ext, CT,
+                *bufs, lq._scratch, lq._O)
 
     def _step_physics(self, w0: float, dw: float, h: float, q7: float, w_sub: np.ndarray | None = None) -> float:
         """The tick's physics steps from wrist target ``q7``: the velocity ramps by ``dw`` per
