@@ -1501,5 +1501,157 @@ _SIGS["matvec3_many"] = (_matvec3_many, (nt.void(_A2, _A2, _A2),))
 NAMES = tuple(_SIGS)
 
 
+
+# ------------------------------------------------------------------ the world's sensing, fused
+
+
+@intrinsic
+def _f8_at(typingctx: Any, addr: Any) -> Any:
+    """The address ``addr`` (an integer) as a ``double *``."""
+    if not isinstance(addr, nt.Integer):
+        return None
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        return builder.inttoptr(args[0], ir.DoubleType().as_pointer())
+
+    return nt.CPointer(nt.float64)(addr), codegen
+
+
+@intrinsic
+def _i8_at(typingctx: Any, addr: Any) -> Any:
+    """The address ``addr`` (an integer) as an ``int64_t *``."""
+    if not isinstance(addr, nt.Integer):
+        return None
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        return builder.inttoptr(args[0], ir.IntType(64).as_pointer())
+
+    return nt.CPointer(nt.int64)(addr), codegen
+
+
+def _pv1(PT: np.ndarray, k: int) -> np.ndarray:
+    return numba.carray(_f8_at(PT[4 * k]), (PT[4 * k + 1],))
+
+
+def _pv2(PT: np.ndarray, k: int) -> np.ndarray:
+    return numba.carray(_f8_at(PT[4 * k]), (PT[4 * k + 1], PT[4 * k + 2]))
+
+
+def _pv3(PT: np.ndarray, k: int) -> np.ndarray:
+    return numba.carray(_f8_at(PT[4 * k]), (PT[4 * k + 1], PT[4 * k + 2], PT[4 * k + 3]))
+
+
+def _pi1(PT: np.ndarray, k: int) -> np.ndarray:
+    return numba.carray(_i8_at(PT[4 * k]), (PT[4 * k + 1],))
+
+
+# The arrays world_sense reads through PT (their addresses and shapes, packed once by the world:
+# arrays that are made once and never replaced), then its integer flags.
+(W_QPOS, W_QVEL, W_QADR, W_VADR, W_CFRC, W_SCOM, W_XANCHOR, W_XMAT, W_JID, W_BODY, W_ROOT, W_PERP, W_BEND,
+ W_MS, W_INTERP, W_TAUSUB, W_TP, W_TKR, W_TE, W_TZ, W_FSTATE, W_FSCRATCH, W_FLAST, W_FOXY, W_SXMAT, W_SXPOS,
+ W_XIPOS, W_XFRC, W_BMASS, W_HELD, W_HIST, W_FC, W_LOADS, W_GK, W_BQ, W_BK, W_BU, W_SLOW, W_CST, W_NS) = range(40)
+W_ARRAYS = 40
+(F_BEND, F_TFLAGS, F_TACTILE, F_QNOISE, F_QSTEP, F_DQNOISE, F_DQSTEP) = range(7)
+F_SIZE = 7
+(NS_QNOISE, NS_QSTEP, NS_DQNOISE, NS_DQSTEP, NS_MCUP, NS_DT, NS_G, NS_LOCX, NS_LOCY) = range(9)
+NS_SIZE = 9
+
+
+def _world_sense(rne: int, model: int, data: int, PT: np.ndarray, t0: float, t: float, ki: int, kf: float,
+                 knots: np.ndarray, noise: np.ndarray, npos: int, G: np.ndarray, idx: np.ndarray, load: np.ndarray,
+                 lxy: np.ndarray, rows: np.ndarray, rpos: int, bt_rows: np.ndarray, bpos: int, drift: np.ndarray,
+                 zq: np.ndarray, zdq: np.ndarray, zpos: int, measure: bool, tau_t: np.ndarray, tau: np.ndarray,
+                 ft: np.ndarray, ft_t: np.ndarray, bt: np.ndarray, q: np.ndarray, dq: np.ndarray) -> None:
+    """``SimCell._sense`` in one call, the same operations in the same order as the kernels and
+    the numpy it replaces (bit for bit): the true joint state, the bending moments (MuJoCo's C
+    ``mj_rnePostConstraint`` at address ``rne``, then :func:`bending`), the 1 kHz sample times
+    ``t0 + ms`` and the torque block (:func:`torque_block`, drift knots ``ki``, ``kf``, noise rows
+    from ``npos``), the F/T plate's block (:func:`plate_block`, its matrix ``G`` and output rows
+    ``idx``, the load ``load`` at the landing point ``lxy`` (NaN: the receiver's axis), rows from
+    ``rpos``), the fingertip loads and the electrodes (:func:`held_wrench_split`,
+    :func:`electrodes`, into ``bt[0]``), and with ``measure`` the measured joint state (noise rows
+    ``zq[zpos]``, ``zdq[zpos]`` scaled, then the encoder steps: ``rint(x / step) * step``) in
+    ``q``, ``dq``. ``PT``: the addresses and shapes of the arrays that never change (``W_*``),
+    then the flags (``F_*``)."""
+    fl = 4 * W_ARRAYS
+    qpos = _pv1_jit(PT, W_QPOS)
+    qvel = _pv1_jit(PT, W_QVEL)
+    qadr = _pi1_jit(PT, W_QADR)
+    vadr = _pi1_jit(PT, W_VADR)
+    nj = qadr.shape[0]
+    for j in range(nj):
+        q[j] = qpos[qadr[j]]
+        dq[j] = qvel[vadr[j]]
+    bend = _pv2_jit(PT, W_BEND)
+    if PT[fl + F_BEND]:
+        _call_mj(rne, model, data)
+        _bending_jit(_pv2_jit(PT, W_CFRC), _pv2_jit(PT, W_SCOM), _pv2_jit(PT, W_XANCHOR), _pv2_jit(PT, W_XMAT),
+                     _pi1_jit(PT, W_JID), _pi1_jit(PT, W_BODY), _pi1_jit(PT, W_ROOT), _pv3_jit(PT, W_PERP), bend)
+    ms = _pv1_jit(PT, W_MS)
+    for s in range(ms.shape[0]):
+        tau_t[s] = t0 + ms[s]
+    _torque_block_jit(_pv2_jit(PT, W_INTERP), _pv2_jit(PT, W_TAUSUB), _pv2_jit(PT, W_TP), _pv1_jit(PT, W_TKR), q, dq,
+                      knots, ki, kf, noise, npos, tau, _pv2_jit(PT, W_TE), _pv2_jit(PT, W_TZ), bend,
+                      PT[fl + F_TFLAGS])
+    NS = _pv1_jit(PT, W_NS)
+    oxy = _pv2_jit(PT, W_FOXY)
+    if math.isnan(lxy[0]):
+        oxy[0, 0] = 0.0
+        oxy[0, 1] = 0.0
+    else:
+        oxy[0, 0] = lxy[0] - NS[NS_LOCX]
+        oxy[0, 1] = lxy[1] - NS[NS_LOCY]
+    _plate_block_jit(G, _pv2_jit(PT, W_FSTATE), _pv2_jit(PT, W_FSCRATCH), load, oxy, rows, rpos, tau_t, idx, ft, ft_t,
+                     _pv1_jit(PT, W_FLAST))
+    if PT[fl + F_TACTILE]:
+        loads = _pv1_jit(PT, W_LOADS)
+        _held_wrench_split_jit(_pv2_jit(PT, W_SXMAT), _pv2_jit(PT, W_SXPOS), _pv2_jit(PT, W_XIPOS),
+                               _pv2_jit(PT, W_XFRC), _pv1_jit(PT, W_BMASS), _pi1_jit(PT, W_HELD), NS[NS_MCUP],
+                               NS[NS_DT], NS[NS_G], _pv1_jit(PT, W_HIST), _pv1_jit(PT, W_FC), loads)
+        _electrodes_jit(loads, True, t, bt_rows, bpos, drift, _pv2_jit(PT, W_GK), _pv2_jit(PT, W_BQ),
+                        _pv1_jit(PT, W_BK), _pv2_jit(PT, W_BU), _pv2_jit(PT, W_SLOW), _pv1_jit(PT, W_CST), bt[0])
+    if measure:
+        qn, qs, dqn, dqs = NS[NS_QNOISE], NS[NS_QSTEP], NS[NS_DQNOISE], NS[NS_DQSTEP]
+        for j in range(nj):
+            x = q[j]
+            if PT[fl + F_QNOISE]:
+                x = x + zq[zpos, j] * qn
+            if PT[fl + F_QSTEP]:
+                x = np.rint(x / qs) * qs
+            q[j] = x
+            x = dq[j]
+            if PT[fl + F_DQNOISE]:
+                x = x + zdq[zpos, j] * dqn
+            if PT[fl + F_DQSTEP]:
+                x = np.rint(x / dqs) * dqs
+            dq[j] = x
+
+
+def _rint_many(x: np.ndarray, step: float, out: np.ndarray) -> None:
+    """``rint(x / step) * step`` of each element as :func:`world_sense` computes it (for the world's
+    check against numpy's)."""
+    for i in range(x.shape[0]):
+        out[i] = np.rint(x[i] / step) * step
+
+
+_pv1_jit = numba.njit(cache=False)(_pv1)
+_pv2_jit = numba.njit(cache=False)(_pv2)
+_pv3_jit = numba.njit(cache=False)(_pv3)
+_pi1_jit = numba.njit(cache=False)(_pi1)
+_bending_jit = numba.njit(cache=False, error_model="numpy")(_bending)
+_torque_block_jit = numba.njit(cache=False, error_model="numpy")(_torque_block)
+_plate_block_jit = numba.njit(cache=False, error_model="numpy")(_plate_block)
+_held_wrench_split_jit = numba.njit(cache=False, error_model="numpy")(_held_wrench_split)
+_electrodes_jit = numba.njit(cache=False, error_model="numpy")(_electrodes)
+"""Pieces of :func:`world_sense` (compiled into it)."""
+
+_A1r = nt.Array(nt.float64, 1, "C", readonly=True)
+_SIGS["world_sense"] = (_world_sense, tuple(
+    nt.void(_i8, _i8, _i8, _i8[::1], _f8, _f8, _i8, _f8, _A2, _A2, _i8, _A2, _i8[::1], ld, ld, _A2, _i8, _A3, _i8,
+            _A2, _A2, _A2, _i8, nt.boolean, _A1, _A2, _A2, _A1, _i2[:, :, ::1], _A1, _A1) for ld in (_A1, _A1r)))
+_SIGS["rint_many"] = (_rint_many, (nt.void(_A1, _f8, _A1),))
+NAMES = tuple(_SIGS)
+
+
 __all__ = ["BT_K_SIZE", "LOAD_FIELDS", "NAMES", "TORQUE_CROSSTALK", "TORQUE_EXTRA", "TORQUE_HEATING",
            "TORQUE_HYSTERESIS", "TORQUE_STATE", "kernel", "mj_function_address", "notes", "warm_up", "warmup_seconds"]

@@ -41,6 +41,8 @@ from pourfeel.sim import kernels
 from pourfeel.sim.arm import ArmPerturbation, PerturbationParams
 from pourfeel.sim.arms import ARM_NAMES, ArmChoiceParams, arm_spec, check_arm_name, joint_names_in
 from pourfeel.sim.bending import JointBending
+from pourfeel.sim import biotac as _biotac
+from pourfeel.sim import sensors as _sensors
 from pourfeel.sim.biotac import BioTacPair, BioTacParams, ContactParams, FingertipGrasp
 from pourfeel.sim.container import Container, ContainerParams
 from pourfeel.sim.ik import waypoints
@@ -280,6 +282,24 @@ _JITTER_BLOCK = 1024
 """Command delays drawn at once."""
 
 _FUSED_OK: list[bool] = []
+_SENSE_OK: list[bool] = []
+
+
+def _fused_sense_ok() -> bool:
+    """Whether the compiled sensing's encoder steps (``rint(x / step) * step``) are numpy's here,
+    bit for bit (checked once per process, ties included)."""
+    if not _SENSE_OK:
+        try:
+            rng = np.random.default_rng(0x5EED)
+            step = 9.6e-5
+            x = np.concatenate([(np.arange(-40, 40) + 0.5) * step, rng.uniform(-4.0, 4.0, 4096)])
+            got = np.empty(x.shape[0])
+            kernels.kernel("rint_many")(x, step, got)
+            ok = np.array_equal(got, np.rint(x / step) * step)
+        except Exception:  # noqa: BLE001 - any failure: the Python path
+            ok = False
+        _SENSE_OK.append(bool(ok))
+    return _SENSE_OK[0]
 
 
 def _fused_tick_ok() -> bool:
@@ -497,6 +517,11 @@ class SimCell:
         self._last_snapshot: SensorSnapshot | None = None
         self.onset_tilt_true = math.nan
         self._lip_nominal = _NominalLip(self.nominal)
+        # the measured state's noise, drawn a block of ticks at a time (the same numbers, in the
+        # same order, as one draw of N_JOINTS a tick)
+        self._zq = self._zdq = _NO_Z
+        self._z_i = _STATE_BLOCK
+        self._sense_setup()
 
     # -- set-up ---------------------------------------------------------------------------------
 
@@ -709,7 +734,147 @@ class SimCell:
         R = v.site_xmat[self._cup_site].reshape(3, 3)
         v.xfrc_applied[self._cup_body, :3] = R @ step.source_force_c
 
+    def _sense_setup(self) -> None:
+        """The fused sensing's constants: the addresses and shapes of the arrays it reads (made
+        once here and never replaced: the cell keeps them), its flags and scalars."""
+        self._sense_kernel = None
+        self._n_ms = self._ms.shape[0]
+        self._ms0, self._msl = float(self._ms[0]), float(self._ms[-1])
+        rne = kernels.mj_function_address("mj_rnePostConstraint")
+        if self._mj_step is None or rne is None or not _fused_sense_ok():
+            return
+        m, d, ts, ft, bt = self.model, self.data, self.torque_sensors, self.ft, self.biotac
+        b = self._bending
+        i8 = np.int64
+        none2, none_i = np.zeros((1, 1)), np.zeros(1, dtype=i8)
+        bend_arrays = ((d.cfrc_int, d.subtree_com, d.xanchor, d.xmat, b._jid, b._body, b._root, b._perp, b._out)
+                       if b is not None else (none2, none2, none2, none2, none_i, none_i, none_i,
+                                              np.zeros((1, 1, 1)), ts._no_bend))
+        rp = self.config.robot
+        NS = np.zeros(kernels.NS_SIZE)
+        NS[kernels.NS_QNOISE], NS[kernels.NS_QSTEP] = rp.joint_angle_noise_std_rad, rp.joint_angle_resolution_rad
+        NS[kernels.NS_DQNOISE], NS[kernels.NS_DQSTEP] = (rp.joint_velocity_noise_std_radps,
+                                                         rp.joint_velocity_resolution_radps)
+        NS[kernels.NS_MCUP], NS[kernels.NS_DT], NS[kernels.NS_G] = self._cup_mass, self.dt, GRAVITY
+        NS[kernels.NS_LOCX], NS[kernels.NS_LOCY] = self.location_xy
+        arrays = [d.qpos, d.qvel, np.ascontiguousarray(self._qadr, dtype=i8), np.ascontiguousarray(self._vadr, dtype=i8),
+                  *bend_arrays, self._ms, self._interp_w, self._tau_sub, ts._P, ts._kr, ts._E, ts._Z, ft._state,
+                  ft._scratch, ft._last, ft._oxy, d.site_xmat, d.site_xpos, d.xipos, d.xfrc_applied, m.body_mass,
+                  self._held_ids, self._com_hist, self.fingertips.constants, self._loads, bt._gk, _biotac._Q, bt._K,
+                  bt._u, bt._slow, bt._creep_state, NS]
+        assert len(arrays) == kernels.W_ARRAYS
+        PT = np.zeros(4 * kernels.W_ARRAYS + kernels.F_SIZE, dtype=i8)
+        for k, a in enumerate(arrays):
+            if not (a.flags.c_contiguous and a.dtype in (np.float64, i8) and a.ndim <= 3):
+                return
+            PT[4 * k] = a.ctypes.data
+            PT[4 * k + 1:4 * k + 1 + a.ndim] = a.shape
+        fl = 4 * kernels.W_ARRAYS
+        PT[fl + kernels.F_BEND] = b is not None
+        PT[fl + kernels.F_TFLAGS] = ts._flags
+        PT[fl + kernels.F_TACTILE] = self.tactile
+        PT[fl + kernels.F_QNOISE], PT[fl + kernels.F_QSTEP] = self._q_noise > 0, self._q_step > 0
+        PT[fl + kernels.F_DQNOISE], PT[fl + kernels.F_DQSTEP] = self._dq_noise > 0, self._dq_step > 0
+        self._sense_arrays = arrays  # the addresses in PT stay valid while the cell holds them
+        self._PT = PT
+        self._rne = rne
+        self._sense_kernel = kernels.kernel("world_sense")
+
     def _sense(self, discard: bool = False) -> SensorSnapshot | None:
+        step = self._last_liquid
+        load = step.receiver_load_n
+        if self._sense_kernel is None or load.shape[0] != self._n_ms:
+            return self._sense_py(discard)
+        t = self.t
+        t0 = t - self.dt
+        n = self._n_ms
+        # the torque sensors' drift knot and noise rows (JointTorqueSensors.measure_interpolated)
+        ts = self.torque_sensors
+        tm = 0.5 * ((t0 + self._ms0) + (t0 + self._msl))
+        x = tm * _sensors._INV_KNOT
+        i = int(x)
+        if i != ts._knot or not tm >= 0.0:
+            i, _ = ts._locate(tm)
+            ts._knot = i
+        noise = ts._noise
+        if noise is None:
+            nbuf, npos = ts._no_noise(n), 0
+        else:
+            npos = noise._pos
+            nbuf = noise._buf
+            if npos + n <= nbuf.shape[0]:
+                noise._pos = npos + n
+            else:
+                nbuf, npos = noise.take(n), 0
+        # the plate's block and output rows (ForceTorquePlate.measure)
+        ft = self.ft
+        blk = ft._block(n)
+        ft._k += n
+        rs, m = ft._rows, blk.m
+        rpos = rs._pos
+        rbuf = rs._buf
+        if rpos + m <= rbuf.shape[0]:
+            rs._pos = rpos + m
+        else:
+            rbuf, rpos = rs.take(m), 0
+        # the electrodes' row and drift (BioTacPair.sample_vector)
+        if self.tactile:
+            bt = self.biotac
+            if abs(t - bt._drift_t) > _biotac._DRIFT_UPDATE_S:
+                bt._drift_now = bt.drift_rate * t
+                bt._drift_t = t
+            rows = bt._rows
+            bpos = rows._pos
+            bbuf = rows._buf
+            if bpos < bbuf.shape[0]:
+                rows._pos = bpos + 1
+            else:
+                bbuf, bpos = rows.take(1), 0
+            drift = bt._drift_now
+            btv = np.empty((1, N_FINGERS, N_ELECTRODES), dtype=np.int16)
+            bt_t = np.array([t])
+        else:
+            bbuf, bpos, drift, btv, bt_t = _NO_BT_ROWS, 0, _NO_DRIFT, _NO_BIOTAC_OUT, _NO_T
+        measure = self._measured_state and not discard
+        zpos = 0
+        if measure:
+            zpos = self._z_i
+            if zpos >= _STATE_BLOCK:
+                self._draw_state_noise()
+                zpos = 0
+            self._z_i = zpos + 1
+        tau_t = np.empty(n)
+        tau = np.empty((n, N_JOINTS))
+        ftv = np.empty((m, 6))
+        ft_t = np.empty(m)
+        q = np.empty(N_JOINTS)
+        dq = np.empty(N_JOINTS)
+        self._sense_kernel(self._rne, self._m_addr, self._d_addr, self._PT, t0, t, i, x - i, ts._knots, nbuf, npos,
+                           blk.G, blk.idx, load, step.landing_xy_w, rbuf, rpos, bbuf, bpos, drift, self._zq, self._zdq,
+                           zpos, measure, tau_t, tau, ftv, ft_t, btv, q, dq)
+        if m:
+            ft._has_output = True
+        if discard:
+            return None
+        if not self.tactile:
+            btv = _NO_BIOTAC
+        tilt = self._tilt_sign * (float(q[WRIST_JOINT]) - self._q7_upright)
+        snap = SensorSnapshot(t=t, q=q, dq=dq, tau=tau, tau_t=tau_t, ft=ftv, ft_t=ft_t,
+                              biotac=btv, biotac_t=bt_t, tilt=tilt)
+        self._last_snapshot = snap
+        return snap
+
+    def _draw_state_noise(self) -> None:
+        """The next block of the measured state's noise (rows: ticks; angles and velocities from
+        their own streams, each drawn only where its noise is on)."""
+        if self._q_noise > 0:
+            self._zq = self._r_q.standard_normal((_STATE_BLOCK, N_JOINTS))
+        if self._dq_noise > 0:
+            self._zdq = self._r_dq.standard_normal((_STATE_BLOCK, N_JOINTS))
+        self._z_i = 0
+
+    def _sense_py(self, discard: bool = False) -> SensorSnapshot | None:
+        """The sensing in Python and the sensors' own methods (where the fused kernel is not used)."""
         v = self._v
         t0 = self.t - self.dt
         # 1 kHz true torques, linearly interpolated between the physics steps' values (2 ms
@@ -748,12 +913,17 @@ class SimCell:
         """The joint angles [rad] and velocities [rad/s] the robot reports for the true ``q``,
         ``dq``: white noise, then the encoder's (and the velocity estimate's) step."""
         # (q and dq are the tick's own copies of the physics' arrays: fancy-indexed)
+        i = self._z_i
+        if i >= _STATE_BLOCK:
+            self._draw_state_noise()
+            i = 0
+        self._z_i = i + 1
         if self._q_noise > 0:
-            q = q + self._r_q.standard_normal(N_JOINTS) * self._q_noise
+            q = q + self._zq[i] * self._q_noise
         if self._q_step > 0:
             q = np.rint(q / self._q_step) * self._q_step
         if self._dq_noise > 0:
-            dq = dq + self._r_dq.standard_normal(N_JOINTS) * self._dq_noise
+            dq = dq + self._zdq[i] * self._dq_noise
         if self._dq_step > 0:
             dq = np.rint(dq / self._dq_step) * self._dq_step
         return q, dq
@@ -896,6 +1066,12 @@ class _Views(NamedTuple):
 
 _NO_BIOTAC = np.zeros((0, N_FINGERS, N_ELECTRODES))
 _NO_T = np.zeros(0)
+_NO_BT_ROWS = np.zeros((1, N_FINGERS, N_ELECTRODES))
+_NO_DRIFT = np.zeros((N_FINGERS, N_ELECTRODES))
+_NO_BIOTAC_OUT = np.zeros((1, N_FINGERS, N_ELECTRODES), dtype=np.int16)
+_NO_Z = np.zeros((1, N_JOINTS))
+_STATE_BLOCK = 512
+"""Ticks of the measured state's noise drawn at once."""
 
 
 class _NominalLip:
