@@ -1653,5 +1653,30 @@ _SIGS["rint_many"] = (_rint_many, (nt.void(_A1, _f8, _A1),))
 NAMES = tuple(_SIGS)
 
 
+
+# ------------------------------------------------------------------------ noise block filters
+
+
+def _lfilter(b: np.ndarray, a: np.ndarray, x: np.ndarray, z: np.ndarray, y: np.ndarray) -> None:
+    """``scipy.signal.lfilter(b, a, x, axis=0, zi=z)`` of each column of ``x`` (n, c) into ``y``,
+    the same operations in the same order as scipy's direct form II transposed loop (bit for
+    bit): ``b``, ``a`` of one length L >= 2 (zero-padded), ``a[0] == 1``; ``z`` (L - 1, c) the
+    delays, advanced in place (scipy's final ``zf``)."""
+    L = b.shape[0]
+    n = x.shape[0]
+    for col in range(x.shape[1]):
+        for k in range(n):
+            xn = x[k, col]
+            yn = z[0, col] + b[0] * xn
+            for m in range(L - 2):
+                z[m, col] = z[m + 1, col] + xn * b[m + 1] - yn * a[m + 1]
+            z[L - 2, col] = xn * b[L - 1] - yn * a[L - 1]
+            y[k, col] = yn
+
+
+_SIGS["lfilter"] = (_lfilter, (nt.void(_A1, _A1, _A2, _A2, _A2),))
+NAMES = tuple(_SIGS)
+
+
 __all__ = ["BT_K_SIZE", "LOAD_FIELDS", "NAMES", "TORQUE_CROSSTALK", "TORQUE_EXTRA", "TORQUE_HEATING",
            "TORQUE_HYSTERESIS", "TORQUE_STATE", "kernel", "mj_function_address", "notes", "warm_up", "warmup_seconds"]

@@ -125,6 +125,38 @@ def _white(rng: np.random.Generator, scale: np.ndarray, rows: int) -> Callable[[
     return draw
 
 
+_FILTER_OK: dict[tuple, bool] = {}
+
+
+def _block_filter(b: np.ndarray, a: np.ndarray) -> Callable[[np.ndarray, np.ndarray, np.ndarray], None] | None:
+    """``f(x, z, y)``: ``scipy.signal.lfilter(b, a, x, axis=0, zi=z)`` of a block ``x`` (n, c) into
+    ``y`` with the delays ``z`` advanced in place, compiled (:func:`pourfeel.sim.kernels.lfilter`,
+    ~10x faster than scipy's on these blocks); None where it would not give scipy's numbers bit
+    for bit (checked once per process and filter on a random block), or ``a[0] != 1``."""
+    L = max(len(a), len(b))
+    bb, aa = np.zeros(L), np.zeros(L)
+    bb[:len(b)], aa[:len(a)] = b, a
+    if L < 2 or aa[0] != 1.0:
+        return None
+    key = (tuple(bb.tolist()), tuple(aa.tolist()))
+    kern = kernels.kernel("lfilter")
+    if key not in _FILTER_OK:
+        rng = np.random.default_rng(0x1F)
+        x = rng.standard_normal((512, 3))
+        z0 = rng.standard_normal((L - 1, 3))
+        want, zf = scipy.signal.lfilter(b, a, x, axis=0, zi=z0)
+        z, y = z0.copy(), np.empty_like(x)
+        kern(bb, aa, x, z, y)
+        _FILTER_OK[key] = bool(np.array_equal(y, want) and np.array_equal(z, zf))
+    if not _FILTER_OK[key]:
+        return None
+
+    def f(x: np.ndarray, z: np.ndarray, y: np.ndarray) -> None:
+        kern(bb, aa, x, z, y)
+
+    return f
+
+
 def _colored(rng: np.random.Generator, std: np.ndarray, taus: tuple[float, ...],
              rows: int) -> Callable[[int], np.ndarray]:
     """Block drawer for the sum of ``len(taus)`` AR(1) processes per element, each of variance
@@ -136,11 +168,17 @@ def _colored(rng: np.random.Generator, std: np.ndarray, taus: tuple[float, ...],
     state = rng.standard_normal((len(taus), *sig.shape)) * sig
     drive = sig * np.sqrt(1.0 - a * a)[:, None]
 
+    filters = [_block_filter(np.array([1.0, 0.0]), np.array([1.0, -a[c]])) for c in range(len(taus))]
+
     def draw(_k0: int) -> np.ndarray:
         out = np.zeros((rows, *sig.shape))
         for c in range(len(taus)):
             w = rng.standard_normal((rows, *sig.shape)) * drive[c]
-            y, _ = scipy.signal.lfilter([1.0], [1.0, -a[c]], w, axis=0, zi=(a[c] * state[c])[None])
+            if filters[c] is not None and w.ndim == 2:
+                y = np.empty_like(w)
+                filters[c](w, np.ascontiguousarray((a[c] * state[c])[None]), y)
+            else:
+                y, _ = scipy.signal.lfilter([1.0], [1.0, -a[c]], w, axis=0, zi=(a[c] * state[c])[None])
             state[c] = y[-1]
             out += y
         return out
@@ -808,6 +846,7 @@ class ForceTorquePlate:
         zi = np.zeros((max(len(self.filter.a), len(self.filter.b)) - 1, 6))
         out_dt = self._decim / FT_INPUT_RATE_HZ
         has_noise = bool(np.any(out_std > 0.0))
+        fast = _block_filter(self.filter.b, self.filter.a)
 
         def draw(k0: int) -> np.ndarray:
             # Output row k is the filter output after input sample (k + 1) * decim - 1; the
@@ -816,7 +855,11 @@ class ForceTorquePlate:
             rows = np.multiply.outer((k0 + 1 + np.arange(n_out)) * out_dt, self.drift_rate)
             if has_noise:
                 w = noise_rng.standard_normal((n_in, 6)) * in_std
-                y, zi = scipy.signal.lfilter(self.filter.b, self.filter.a, w, axis=0, zi=zi)
+                if fast is not None:
+                    y = np.empty_like(w)
+                    fast(w, zi, y)  # zi advanced in place
+                else:
+                    y, zi = scipy.signal.lfilter(self.filter.b, self.filter.a, w, axis=0, zi=zi)
                 rows += y[self._decim - 1::self._decim]
             return rows
 
