@@ -1627,6 +1627,29 @@ def _world_sense(rne: int, model: int, data: int, PT: np.ndarray, t0: float, t: 
             dq[j] = x
 
 
+# The arrays world_tick_packed reads through PT (as world_sense's W_*), then the addresses of
+# mj_step, the model and the data.
+(T_X, T_C, T_I, T_CTRL, T_SENS, T_TAUADR, T_SUB, T_WSUB, T_QVEL, T_SXMAT, T_SXPOS, T_BMASS, T_BIPOS, T_BINERTIA,
+ T_XFRC, T_S, T_K, T_ZH, T_V, T_D, T_RET, T_WEIR, T_EXT, T_CT, T_SCRATCH, T_OUT) = range(26)
+T_ARRAYS = 26
+
+
+def _world_tick_packed(PT: np.ndarray, P: np.ndarray, load: np.ndarray, impact: np.ndarray,
+                       landed: np.ndarray) -> None:
+    """:func:`world_tick` with its fixed arrays read through the table of addresses and shapes
+    ``PT`` (``T_*``; then mj_step's, the model's and the data's addresses): five arguments to
+    convert per call instead of thirty-four. ``P`` (the parcels, which grow) and the load buffers
+    are passed."""
+    e = 4 * T_ARRAYS
+    _world_tick_jit(PT[e], PT[e + 1], PT[e + 2], _pv1_jit(PT, T_X), _pv1_jit(PT, T_C), _pi1_jit(PT, T_I),
+                    _pv1_jit(PT, T_CTRL), _pv1_jit(PT, T_SENS), _pi1_jit(PT, T_TAUADR), _pv2_jit(PT, T_SUB),
+                    _pv1_jit(PT, T_WSUB), _pv1_jit(PT, T_QVEL), _pv2_jit(PT, T_SXMAT), _pv2_jit(PT, T_SXPOS),
+                    _pv1_jit(PT, T_BMASS), _pv2_jit(PT, T_BIPOS), _pv2_jit(PT, T_BINERTIA), _pv2_jit(PT, T_XFRC),
+                    _pv1_jit(PT, T_S), _pv1_jit(PT, T_K), _pv1_jit(PT, T_ZH), P, _pv2_jit(PT, T_V), _pv3_jit(PT, T_D),
+                    _pv1_jit(PT, T_RET), _pv1_jit(PT, T_WEIR), _pv2_jit(PT, T_EXT), _pv1_jit(PT, T_CT), load, impact,
+                    landed, _pv1_jit(PT, T_SCRATCH), _pv1_jit(PT, T_OUT))
+
+
 def _rint_many(x: np.ndarray, step: float, out: np.ndarray) -> None:
     """``rint(x / step) * step`` of each element as :func:`world_sense` computes it (for the world's
     check against numpy's)."""
@@ -1650,6 +1673,8 @@ _SIGS["world_sense"] = (_world_sense, tuple(
     nt.void(_i8, _i8, _i8, _i8[::1], _f8, _f8, _i8, _f8, _A2, _A2, _i8, _A2, _i8[::1], ld, ld, _A2, _i8, _A3, _i8,
             _A2, _A2, _A2, _i8, nt.boolean, _A1, _A2, _A2, _A1, _i2[:, :, ::1], _A1, _A1) for ld in (_A1, _A1r)))
 _SIGS["rint_many"] = (_rint_many, (nt.void(_A1, _f8, _A1),))
+_world_tick_jit = numba.njit(cache=False, error_model="numpy")(_world_tick)
+_SIGS["world_tick_packed"] = (_world_tick_packed, (nt.void(_i8[::1], _A2, _A1, _A1, _A1),))
 NAMES = tuple(_SIGS)
 
 

@@ -333,6 +333,21 @@ def _fused_tick_ok() -> bool:
     return _FUSED_OK[0]
 
 
+def _address_table(arrays: list[np.ndarray], tail: tuple[int, ...]) -> np.ndarray:
+    """Address and shape (4 int64 each: address, then up to three extents) of each array, then
+    ``tail``: how the fused kernels read the arrays that never change (one argument to convert
+    per call instead of one per array). Each array must be C-contiguous float64 or int64 and
+    stay alive and in place while the table is used."""
+    PT = np.zeros(4 * len(arrays) + len(tail), dtype=np.int64)
+    for k, a in enumerate(arrays):
+        if not (a.flags.c_contiguous and a.dtype in (np.float64, np.int64) and 1 <= a.ndim <= 3):
+            raise ValueError(f"array {k} of the address table: {a.dtype} {a.shape} C={a.flags.c_contiguous}")
+        PT[4 * k] = a.ctypes.data
+        PT[4 * k + 1:4 * k + 1 + a.ndim] = a.shape
+    PT[4 * len(arrays):] = tail
+    return PT
+
+
 class SimCell:
     """One trial in the simulated cell.
 
@@ -506,7 +521,9 @@ class SimCell:
         # the delays are drawn a block at a time (the same numbers, in the same order, as one draw a tick)
         self._jit_buf: list[float] = []
         self._jit_i = 0
-        self._tick_kernel = kernels.kernel("world_tick") if self._mj_step is not None and _fused_tick_ok() else None
+        self._tick_kernel = (kernels.kernel("world_tick_packed") if self._mj_step is not None and _fused_tick_ok()
+                             else None)
+        self._tick_PT: np.ndarray | None = None
         self._tick_key: tuple = ()
         self._tick_args: tuple = ()
         lag = self._lag
@@ -679,12 +696,18 @@ class SimCell:
         self._tick_kernel(*args)
 
     def _fused_args(self, P: np.ndarray, bufs: tuple) -> tuple:
-        v, m, lq = self._v, self.model, self.liquid
-        V, D, ret, weir, ext, CT = lq._tables
-        return (self._mj_step, self._m_addr, self._d_addr, self._X, self._C, self._I, v.ctrl, v.sensordata,
-                self._tau_adr, self._tau_sub, self._w_sub, v.qvel, v.site_xmat, v.site_xpos, m.body_mass,
-                m.body_ipos, m.body_inertia, v.xfrc_applied, lq._S, lq._K, lq._zh, P, V, D, ret, weir, ext, CT,
-                *bufs, lq._scratch, lq._O)
+        """The compiled tick's arguments: the table of its fixed arrays (made once and never
+        replaced: the cell keeps them), the parcels and the load buffers."""
+        if self._tick_PT is None:
+            v, m, lq = self._v, self.model, self.liquid
+            V, D, ret, weir, ext, CT = lq._tables
+            arrays = [self._X, self._C, self._I, v.ctrl, v.sensordata, self._tau_adr, self._tau_sub, self._w_sub,
+                      v.qvel, v.site_xmat, v.site_xpos, m.body_mass, m.body_ipos, m.body_inertia, v.xfrc_applied,
+                      lq._S, lq._K, lq._zh, V, D, ret, weir, ext, CT, lq._scratch, lq._O]
+            assert len(arrays) == kernels.T_ARRAYS
+            self._tick_arrays = arrays  # the addresses in the table stay valid while the cell holds them
+            self._tick_PT = _address_table(arrays, (self._mj_step, self._m_addr, self._d_addr))
+        return (self._tick_PT, P, *bufs)
 
     def _step_physics(self, w0: float, dw: float, h: float, q7: float, w_sub: np.ndarray | None = None) -> float:
         """The tick's physics steps from wrist target ``q7``: the velocity ramps by ``dw`` per
@@ -763,12 +786,10 @@ class SimCell:
                   self._held_ids, self._com_hist, self.fingertips.constants, self._loads, bt._gk, _biotac._Q, bt._K,
                   bt._u, bt._slow, bt._creep_state, NS]
         assert len(arrays) == kernels.W_ARRAYS
-        PT = np.zeros(4 * kernels.W_ARRAYS + kernels.F_SIZE, dtype=i8)
-        for k, a in enumerate(arrays):
-            if not (a.flags.c_contiguous and a.dtype in (np.float64, i8) and a.ndim <= 3):
-                return
-            PT[4 * k] = a.ctypes.data
-            PT[4 * k + 1:4 * k + 1 + a.ndim] = a.shape
+        try:
+            PT = _address_table(arrays, (0,) * kernels.F_SIZE)
+        except ValueError:  # an array of another layout: the Python path
+            return
         fl = 4 * kernels.W_ARRAYS
         PT[fl + kernels.F_BEND] = b is not None
         PT[fl + kernels.F_TFLAGS] = ts._flags
