@@ -621,6 +621,28 @@ class Liquid:
             bufs = self._bufs[n] = (np.zeros(n), np.zeros(n), np.zeros(n))
         return n, bufs, S[kernels.L_RECEIVED]
 
+    def _finish_load(self, dt: float, n: int, bufs: tuple, received0: float) -> tuple[np.ndarray, np.ndarray, float,
+                                                                                     bool]:
+        """What the world's sensing reads of the compiled step just run: :meth:`_finish`'s
+        ``(receiver_load_n, landing_xy_w, load_dt_s, first_outflow)`` (the same arrays), without
+        building the whole :class:`LiquidStep`."""
+        first, was_landed, land_x, land_y = self._O[kernels.O_FIRST:kernels.O_LANDY + 1].tolist()
+        if was_landed:
+            return bufs[0].copy(), np.array((land_x, land_y)), dt / n, first != 0.0
+        if self._load_key != (n, received0):
+            self._nothing_landed(n, received0)
+        return self._load_arr, _NAN_XY, dt / n, first != 0.0
+
+    def _nothing_landed(self, n: int, received0: float) -> None:
+        """One shared read-only load array per (samples, received volume), for ticks where
+        nothing lands."""
+        arr = np.full(n, _RHO * _G * received0)
+        arr.flags.writeable = False
+        self._load_arr, self._load_key = arr, (n, received0)
+        zeros = np.zeros(n)
+        zeros.flags.writeable = False
+        self._zeros = zeros
+
     def _finish(self, dt: float, n: int, bufs: tuple, received0: float) -> LiquidStep:
         """The :class:`LiquidStep` of the compiled step just run (its outputs in ``self._O``)."""
         S = self._S
@@ -633,13 +655,7 @@ class Liquid:
             landing_xy = np.array((land_x, land_y))
         else:
             if self._load_key != (n, received0):
-                # nothing lands: one shared read-only array per (samples, received volume)
-                arr = np.full(n, _RHO * _G * received0)
-                arr.flags.writeable = False
-                self._load_arr, self._load_key = arr, (n, received0)
-                zeros = np.zeros(n)
-                zeros.flags.writeable = False
-                self._zeros = zeros
+                self._nothing_landed(n, received0)
             receiver_load = self._load_arr
             impact_arr = self._zeros
             landing_xy = _NAN_XY

@@ -524,7 +524,7 @@ class SimCell:
         self._tick_kernel = (kernels.kernel("world_tick_packed") if self._mj_step is not None and _fused_tick_ok()
                              else None)
         self._tick_PT: np.ndarray | None = None
-        self._tick_key: tuple = ()
+        self._tick_parcels = self._tick_bufs = None
         self._tick_args: tuple = ()
         lag = self._lag
         self._C = np.array([1.0 if lag <= 0 else 1.0 - math.exp(-self.dt / lag), self._tilt_sign,
@@ -644,6 +644,7 @@ class SimCell:
         step = self.liquid.step(dt, theta, self._tilt_sign * dq7, lip, pour_dir, self.receiver)
         self._set_liquid_load(step)
         self._last_liquid = step
+        self._last_load, self._last_lxy, self._last_load_dt = step.receiver_load_n, step.landing_xy_w, step.load_dt_s
         info = self.info
         info.tilt_true = theta
         if step.first_outflow and not info.first_outflow:
@@ -667,9 +668,9 @@ class SimCell:
         lq = self.liquid
         n, bufs, received0 = lq._begin(dt, self.receiver)
         P = lq._P
-        if self._tick_key != (id(P), id(bufs)):
+        if P is not self._tick_parcels or bufs is not self._tick_bufs:
             self._tick_args = self._fused_args(P, bufs)
-            self._tick_key = (id(P), id(bufs))
+            self._tick_parcels, self._tick_bufs = P, bufs
         X = self._X
         if jit:
             i = self._jit_i
@@ -679,21 +680,18 @@ class SimCell:
                 i = 0
             self._jit_i = i + 1
             X[kernels.X_DELAY] = buf[i]
-        self._physics_liquid_load(*self._tick_args)
+        self._tick_kernel(*self._tick_args)
         self.t += dt
         self.tick_count += 1
-        step = lq._finish(dt, n, bufs, received0)
-        self._last_liquid = step
+        # what the sensing reads of the step (the full LiquidStep is not built here)
+        self._last_liquid = None
+        self._last_load, self._last_lxy, self._last_load_dt, first = lq._finish_load(dt, n, bufs, received0)
         info = self.info
         theta = float(X[kernels.X_THETA])
         info.tilt_true = theta
-        if step.first_outflow and not info.first_outflow:
+        if first and not info.first_outflow:
             info.first_outflow = True
             self.onset_tilt_true = theta
-
-    def _physics_liquid_load(self, *args) -> None:
-        """The compiled tick itself (a method of its own, so that a profiler sees it)."""
-        self._tick_kernel(*args)
 
     def _fused_args(self, P: np.ndarray, bufs: tuple) -> tuple:
         """The compiled tick's arguments: the table of its fixed arrays (made once and never
@@ -802,8 +800,7 @@ class SimCell:
         self._sense_kernel = kernels.kernel("world_sense")
 
     def _sense(self, discard: bool = False) -> SensorSnapshot | None:
-        step = self._last_liquid
-        load = step.receiver_load_n
+        load = self._last_load
         if self._sense_kernel is None or load.shape[0] != self._n_ms:
             return self._sense_py(discard)
         t = self.t
@@ -871,7 +868,7 @@ class SimCell:
         q = np.empty(N_JOINTS)
         dq = np.empty(N_JOINTS)
         self._sense_kernel(self._rne, self._m_addr, self._d_addr, self._PT, t0, t, i, x - i, ts._knots, nbuf, npos,
-                           blk.G, blk.idx, load, step.landing_xy_w, rbuf, rpos, bbuf, bpos, drift, self._zq, self._zdq,
+                           blk.G, blk.idx, load, self._last_lxy, rbuf, rpos, bbuf, bpos, drift, self._zq, self._zdq,
                            zpos, measure, tau_t, tau, ftv, ft_t, btv, q, dq)
         if m:
             ft._has_output = True
@@ -905,11 +902,10 @@ class SimCell:
         dq = v.qvel[self._vadr]
         bend = self._bending() if self._bending is not None else None
         tau = self.torque_sensors.measure_interpolated(tau_t, self._interp_w, self._tau_sub, q, dq, bend)
-        step = self._last_liquid
-        load = step.receiver_load_n
+        load = self._last_load
         n = load.shape[0]
-        ft_in_t = tau_t if n == self._ms.shape[0] else t0 + np.arange(1, n + 1) * step.load_dt_s
-        lxy = step.landing_xy_w
+        ft_in_t = tau_t if n == self._ms.shape[0] else t0 + np.arange(1, n + 1) * self._last_load_dt
+        lxy = self._last_lxy
         if math.isnan(lxy[0]):
             off = (0.0, 0.0)
         else:
