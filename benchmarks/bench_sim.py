@@ -14,7 +14,10 @@ Real-time factor = dynamically simulated seconds (control ticks x 10 ms; the kin
 phases cost nothing and are not counted) per wall second. Then a per-component breakdown, measured
 with ``time.perf_counter`` around each component in a replica run of the same workloads (the
 components' methods are wrapped for that run only; the timers cost ~0.3 us per call, so the
-instrumented total is a little above the plain one).
+instrumented total is a little above the plain one). Where the world runs its compiled tick, the
+servo, the physics steps, the liquid and its load are one call (``SimCell._fused_tick``) and the
+sensing another (``SimCell._sense_fused``): the first two rows. The rows of the single components
+below them are those of the Python path, and appear only where it runs.
 
 Pinned to one core (``--cpu``, default 0) with single-threaded BLAS. Other work on the machine
 shows up as noise: the best of ``--repeat`` runs is the figure to quote, the median says how
@@ -72,7 +75,7 @@ from pourfeel.kinematics import EndEffectorWrench  # noqa: E402
 from pourfeel.pour import closed_loop_pour  # noqa: E402
 from pourfeel.sim.biotac import BioTacPair  # noqa: E402
 from pourfeel.sim.liquid import Liquid  # noqa: E402
-from pourfeel.sim.sensors import ForceTorquePlate, JointTorqueSensors  # noqa: E402
+from pourfeel.sim.sensors import ForceTorquePlate, JointTorqueSensors, RowStream  # noqa: E402
 from pourfeel.sim.world import SimCell, WorldConfig, load_world  # noqa: E402
 
 BARE_TICKS = 2500
@@ -112,6 +115,9 @@ class _Registry:
 # The components timed in the breakdown: (row name, owner, attribute). Module-level functions
 # (mj_step) are replaced on the mujoco module, methods on their class.
 COMPONENTS: list[tuple[str, object, str]] = [
+    ("tick: servo, physics, liquid, load (1 call)", SimCell, "_fused_tick"),
+    ("sensing: torque, F/T, BioTac, state (1 call)", SimCell, "_sense_fused"),
+    ("  of which noise blocks drawn ahead", RowStream, "take"),
     ("mj_step (5 x 2 ms)", mujoco, "mj_step"),
     ("physics steps (5 x mj_step, compiled)", SimCell, "_step_physics"),
     ("liquid.step", Liquid, "step"),
@@ -127,7 +133,7 @@ COMPONENTS: list[tuple[str, object, str]] = [
     ("feedback.update (F/T)", FTFeedback, "update"),
     ("controller.step", PourController, "step"),
 ]
-NESTED = {"  of which J^+T wrench"}
+NESTED = {"  of which J^+T wrench", "  of which noise blocks drawn ahead"}
 """Rows timed inside another row (not added to the sum)."""
 
 

@@ -1699,7 +1699,38 @@ def _lfilter(b: np.ndarray, a: np.ndarray, x: np.ndarray, z: np.ndarray, y: np.n
             y[k, col] = yn
 
 
+def _noise_block(wn: np.ndarray, scale: np.ndarray, cn: np.ndarray, drive: np.ndarray, a: np.ndarray,
+                 state: np.ndarray, z: np.ndarray, out: np.ndarray) -> None:
+    """A block of the torque sensors' noise, white plus coloured, into ``out`` (rows, j): the
+    white normals ``wn`` (rows, j) times ``scale`` (j,), plus the sum over the components c of
+    the AR(1) filter ``y[k] = a_c y[k - 1] + x[k]`` of the normals ``cn[c]`` (rows, j) times
+    ``drive[c]``, in scipy's ``lfilter([1], [1, -a_c], x, zi=a_c state[c])`` operations, leaving
+    each component's last output in ``state[c]`` (c, j); ``z`` (c, j) scratch. The same
+    operations in the same order as ``sensors._white`` plus ``sensors._colored`` (bit for bit)."""
+    rows = wn.shape[0]
+    nc = cn.shape[0]
+    nj = wn.shape[1]
+    for c in range(nc):
+        for j in range(nj):
+            z[c, j] = a[c] * state[c, j]
+    for k in range(rows):
+        for j in range(nj):
+            out[k, j] = 0.0
+        for c in range(nc):
+            am = -a[c]
+            for j in range(nj):
+                x = cn[c, k, j] * drive[c, j]
+                y = z[c, j] + 1.0 * x
+                z[c, j] = x * 0.0 - y * am
+                state[c, j] = y
+                out[k, j] = out[k, j] + y
+        for j in range(nj):
+            out[k, j] = wn[k, j] * scale[j] + out[k, j]
+
+
 _SIGS["lfilter"] = (_lfilter, (nt.void(_A1, _A1, _A2, _A2, _A2),))
+_SIGS["noise_block"] = (_noise_block, (nt.void(_A2, _A1, _A3, _A2, _A1, _A2, _A2, _A2),))
+
 NAMES = tuple(_SIGS)
 
 

@@ -157,6 +157,55 @@ def _block_filter(b: np.ndarray, a: np.ndarray) -> Callable[[np.ndarray, np.ndar
     return f
 
 
+_FUSED_NOISE_OK: list[bool] = []
+
+
+def _white_colored(white_rng: np.random.Generator, scale: np.ndarray, colored_rng: np.random.Generator,
+                   std: np.ndarray, taus: tuple[float, ...], rows: int) -> Callable[[int], np.ndarray] | None:
+    """Block drawer for ``_white(white_rng, scale, rows)(k0) + _colored(colored_rng, std, taus,
+    rows)(k0)`` in one compiled pass (:func:`pourfeel.sim.kernels.noise_block`: the same numbers
+    from the same draws, without numpy's temporaries); None where it would not give the numpy and
+    scipy drawers' numbers bit for bit here (checked once per process on small blocks) or for
+    noise of more than one axis. Draws the coloured noise's start now, as ``_colored`` does."""
+    scale = np.asarray(scale, dtype=float)
+    if scale.ndim != 1:
+        return None
+    if not _FUSED_NOISE_OK:
+        ok = True
+        try:
+            sc, sd, tt = np.array([0.08, 0.03]), np.array([0.01, 0.004]), (0.01, 0.1, 1.0)
+            ref_w, ref_c = _white(np.random.default_rng(1), sc, 64), _colored(np.random.default_rng(2), sd, tt, 64)
+            got = _white_colored_draw(np.random.default_rng(1), sc, np.random.default_rng(2), sd, tt, 64)
+            ok = all(np.array_equal(got(k), ref_w(k) + ref_c(k)) for k in (0, 64, 128))
+        except Exception:  # noqa: BLE001 - any failure: the numpy and scipy drawers
+            ok = False
+        _FUSED_NOISE_OK.append(bool(ok))
+    if not _FUSED_NOISE_OK[0]:
+        return None
+    return _white_colored_draw(white_rng, scale, colored_rng, std, taus, rows)
+
+
+def _white_colored_draw(white_rng: np.random.Generator, scale: np.ndarray, colored_rng: np.random.Generator,
+                        std: np.ndarray, taus: tuple[float, ...], rows: int) -> Callable[[int], np.ndarray]:
+    scale = np.ascontiguousarray(scale, dtype=float)
+    a = np.exp(-SAMPLE_S / np.asarray(taus, dtype=float))
+    sig = np.asarray(std, dtype=float) / math.sqrt(len(taus))
+    state = np.ascontiguousarray(colored_rng.standard_normal((len(taus), *sig.shape)) * sig)
+    drive = np.ascontiguousarray(sig * np.sqrt(1.0 - a * a)[:, None])
+    z = np.zeros(state.shape)
+    kern = kernels.kernel("noise_block")
+    shape = (rows, *sig.shape)
+
+    def draw(_k0: int) -> np.ndarray:
+        wn = white_rng.standard_normal(shape)
+        cn = colored_rng.standard_normal((len(taus), *shape))  # the components' draws, in order
+        out = np.empty(shape)
+        kern(wn, scale, cn, drive, a, state, z, out)
+        return out
+
+    return draw
+
+
 def _colored(rng: np.random.Generator, std: np.ndarray, taus: tuple[float, ...],
              rows: int) -> Callable[[int], np.ndarray]:
     """Block drawer for the sum of ``len(taus)`` AR(1) processes per element, each of variance
@@ -487,13 +536,21 @@ class JointTorqueSensors:
 
         noise = _per_joint(p.noise_std_nm)
         rows = int(_NOISE_BLOCK_S * 1000)
-        white = _white(noise_rng, noise, rows) if np.any(noise > 0.0) else None
         self._colored_std = _per_joint(p.colored_noise_std_nm)
+        both = np.any(noise > 0.0) and np.any(self._colored_std > 0.0)
+        white = _white(noise_rng, noise, rows) if np.any(noise > 0.0) and not both else None
         colored = (_colored(extra_rng, self._colored_std, p.colored_noise_time_s, rows)
-                   if np.any(self._colored_std > 0.0) else None)
-        if white is not None and colored is not None:
-            def draw(k0: int) -> np.ndarray:
-                return white(k0) + colored(k0)
+                   if np.any(self._colored_std > 0.0) and not both else None)
+        if both:
+            fused = _white_colored(noise_rng, noise, extra_rng, self._colored_std, p.colored_noise_time_s, rows)
+            if fused is not None:
+                draw = fused
+            else:  # the numpy and scipy drawers (made here: the coloured one draws its start now)
+                white = _white(noise_rng, noise, rows)
+                colored = _colored(extra_rng, self._colored_std, p.colored_noise_time_s, rows)
+
+                def draw(k0: int) -> np.ndarray:
+                    return white(k0) + colored(k0)
         else:
             draw = white or colored
         self._noise = RowStream(draw) if draw is not None else None

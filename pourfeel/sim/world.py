@@ -800,9 +800,14 @@ class SimCell:
         self._sense_kernel = kernels.kernel("world_sense")
 
     def _sense(self, discard: bool = False) -> SensorSnapshot | None:
-        load = self._last_load
-        if self._sense_kernel is None or load.shape[0] != self._n_ms:
+        """The tick's sensor samples (``discard``: advance the sensors, return None)."""
+        if self._sense_kernel is None or self._last_load.shape[0] != self._n_ms:
             return self._sense_py(discard)
+        return self._sense_fused(discard)
+
+    def _sense_fused(self, discard: bool) -> SensorSnapshot | None:
+        """:meth:`_sense` through the compiled :func:`pourfeel.sim.kernels.world_sense`."""
+        load = self._last_load
         t = self.t
         t0 = t - self.dt
         n = self._n_ms
