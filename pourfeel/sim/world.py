@@ -800,8 +800,10 @@ class SimCell:
         self._sense_kernel = kernels.kernel("world_sense")
 
     def _sense(self, discard: bool = False) -> SensorSnapshot | None:
-        """The tick's sensor samples (``discard``: advance the sensors, return None)."""
-        if self._sense_kernel is None or self._last_load.shape[0] != self._n_ms:
+        """The tick's sensor samples (``discard``: advance the sensors, return None). A plate whose
+        ``measure`` is replaced on the instance (a :class:`~pourfeel.sim.sensors.PlateRecorder`)
+        is read through it: the Python path."""
+        if self._sense_kernel is None or self._last_load.shape[0] != self._n_ms or "measure" in self.ft.__dict__:
             return self._sense_py(discard)
         return self._sense_fused(discard)
 
