@@ -9,10 +9,25 @@ moments once per control tick, only when the cross-talk is on (``mj_rnePostConst
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import mujoco
 import numpy as np
 
 from pourfeel.sim import kernels
+
+
+@lru_cache(maxsize=16)
+def _perpendiculars(axes: bytes) -> np.ndarray:
+    """Two unit vectors perpendicular to each joint axis (``axes``: the (j, 3) float64 axes'
+    bytes), shape (j, 3, 2); computed once per set of axes (the array is only read)."""
+    perp = np.zeros((len(axes) // 24, 3, 2))
+    for r, a in enumerate(np.frombuffer(axes).reshape(-1, 3)):
+        a = a / np.linalg.norm(a)
+        u1 = np.cross(a, np.eye(3)[int(np.argmin(np.abs(a)))])
+        u1 /= np.linalg.norm(u1)
+        perp[r] = np.stack([u1, np.cross(a, u1)], axis=1)
+    return np.ascontiguousarray(perp)
 
 
 class JointBending:
@@ -30,13 +45,7 @@ class JointBending:
         self._jid = jid
         self._body = np.ascontiguousarray(model.jnt_bodyid[jid], dtype=np.int64)
         self._root = np.ascontiguousarray(model.body_rootid[self._body], dtype=np.int64)
-        perp = np.zeros((len(jid), 3, 2))  # two unit vectors perpendicular to each local axis
-        for r, a in enumerate(model.jnt_axis[jid]):
-            a = a / np.linalg.norm(a)
-            u1 = np.cross(a, np.eye(3)[int(np.argmin(np.abs(a)))])
-            u1 /= np.linalg.norm(u1)
-            perp[r] = np.stack([u1, np.cross(a, u1)], axis=1)
-        self._perp = np.ascontiguousarray(perp)
+        self._perp = _perpendiculars(np.ascontiguousarray(model.jnt_axis[jid]).tobytes())
         self._views = (data.cfrc_int, data.subtree_com, data.xanchor, data.xmat)
         self._out = np.zeros((len(jid), 2))
         self._kernel = kernels.kernel("bending")

@@ -346,6 +346,26 @@ def _maybe(i: int, doc: str) -> property:
     return property(get, set_, doc=doc)
 
 
+def _hinge_table(container: Container) -> tuple[float, np.ndarray]:
+    """The hinge height of the upright-equivalent pendulum vs volume on a uniform grid of 201
+    volumes: ``(volume step [m^3], heights [m])``, a property of the container alone (computed
+    once per container and kept on it; the liquids share the array and only read it)."""
+    tab = getattr(container, "_liquid_hinge_table", None)
+    if tab is None:
+        n = 201
+        dv = container.total_volume / (n - 1)
+        H = container.height
+        zh = []
+        for j in range(n):
+            vol = max(j * dv, 1e-3 * container.total_volume)
+            depth = container.upright_fill_height(vol)
+            _, _, length, bob = _mode(float(container.radius_at(depth)), depth)
+            zh.append(min(max(bob + length, 0.0), 3.0 * H))
+        tab = (dv, np.array(zh))
+        container._liquid_hinge_table = tab
+    return tab
+
+
 class Liquid:
     """The water of one pour: source container, stream, receiver, spill.
 
@@ -438,15 +458,7 @@ class Liquid:
         self._head, self._area, cx, cz = container.lookup(self._v, self._theta_s)
         self._com = (cx, 0.0, cz)
         # hinge height of the upright-equivalent pendulum vs volume (uniform volume grid)
-        n = 201
-        self._zh_dv = container.total_volume / (n - 1)
-        zh = []
-        for j in range(n):
-            vol = max(j * self._zh_dv, 1e-3 * container.total_volume)
-            depth = container.upright_fill_height(vol)
-            _, _, length, bob = _mode(float(container.radius_at(depth)), depth)
-            zh.append(min(max(bob + length, 0.0), 3.0 * self._H))
-        self._zh = np.array(zh)
+        self._zh_dv, self._zh = _hinge_table(container)
         self._damped = math.sqrt(1.0 - self._zeta**2)
         self._n_cache, self._dt_cache = 0, -1.0
         self._load_key: tuple[int, float] = (-1, -1.0)

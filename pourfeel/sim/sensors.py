@@ -22,6 +22,7 @@ depend on how the caller splits time into blocks (the drift is evaluated once pe
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -867,6 +868,20 @@ class _PlateBlock:
         self.m = int(idx.shape[0])
 
 
+@functools.lru_cache(maxsize=64)
+def _plate_block(lowpass: LowPass, n: int, first: int, decim: int) -> _PlateBlock:
+    """The block of ``n`` inputs with outputs from row ``first`` every ``decim``, made once per
+    filter and shape (its arrays are only read)."""
+    return _PlateBlock(lowpass, n, np.arange(first, n, decim))
+
+
+@functools.lru_cache(maxsize=16)
+def _butterworth(order: int, cutoff_hz: float) -> LowPass:
+    """:meth:`LowPass.butterworth` at the plate's input rate, designed once per (order, cutoff)
+    (its arrays are only read)."""
+    return LowPass.butterworth(order, cutoff_hz)
+
+
 class ForceTorquePlate:
     """F/T plate under the receiving container (ATI Axia80-M8).
 
@@ -890,7 +905,7 @@ class ForceTorquePlate:
         self.params = params
         p = params
         noise_rng, trial_rng = rng.spawn(2)
-        self.filter = LowPass.butterworth(p.filter_order, p.cutoff_hz)
+        self.filter = _butterworth(p.filter_order, p.cutoff_hz)
         self._s = self.filter.A.shape[0]
         self._decim = round(FT_INPUT_RATE_HZ / p.output_rate_hz)
         rate_std = np.array([p.drift_rate_std_nps] * 3 + [p.drift_rate_std_nmps] * 3)
@@ -936,7 +951,7 @@ class ForceTorquePlate:
         blk = self._blocks.get(key)
         if blk is None:
             first = (self._decim - 1 - key[1]) % self._decim
-            blk = _PlateBlock(self.filter, n, np.arange(first, n, self._decim))
+            blk = _plate_block(self.filter, n, first, self._decim)
             self._blocks[key] = blk
         return blk
 
