@@ -170,6 +170,19 @@ _ROW_COLS = np.array([_I_T, _S_Q.start, _S_DQ.start, _S_TAU.start, _S_EE.start, 
 block (t, q, dq, tau, EE wrench, BioTacs), then the single columns."""
 
 
+def _window_table(tw: RollingMean, bw: RollingMean) -> np.ndarray:
+    """The addresses and shapes of the two windows' ring arrays and the row's column starts, as
+    :func:`pourfeel.sim.kernels.log_tick_packed` reads them (``kernels.G_*``): arrays a window
+    makes once and only writes in place."""
+    arrays = (tw._buf2, tw._sum, tw._st, tw._mean, bw._buf2, bw._sum, bw._st, bw._mean, _ROW_COLS)
+    PT = np.zeros(4 * kernels.G_ARRAYS, dtype=np.int64)
+    for k, a in enumerate(arrays):
+        assert a.flags.c_contiguous and a.dtype in (np.float64, np.int64) and 1 <= a.ndim <= 2
+        PT[4 * k] = a.ctypes.data
+        PT[4 * k + 1:4 * k + 1 + a.ndim] = a.shape
+    return PT
+
+
 def _f64(x: np.ndarray) -> np.ndarray:
     """``x`` as a C-contiguous float64 array (no copy when it is one)."""
     return x if type(x) is np.ndarray and x.dtype == np.float64 and x.flags.c_contiguous else \
@@ -209,7 +222,8 @@ class PourLogger:
         self._n = 0  # rows written
         self._scal = np.zeros(8)
         self._row_kernel = kernels.kernel("log_row")
-        self._tick_kernel = kernels.kernel("log_tick")
+        self._tick_kernel = kernels.kernel("log_tick_packed")
+        self._tick_PT: np.ndarray | None = None
         self._tau_shape = (N_JOINTS,)
         self._bt_shape = (N_FINGERS, N_ELECTRODES)
 
@@ -420,16 +434,17 @@ class PourLogger:
             grown = np.full((2 * self._buf.shape[0], _N_COLS), np.nan)
             grown[: self._n] = self._buf
             self._buf = grown
-        row = self._buf[self._n]
+        PT = self._tick_PT
+        if PT is None:
+            PT = self._tick_PT = _window_table(tw, bw)
         try:
-            self._tick_kernel(tau, tw._buf2, tw._sum, tw._st, tw._mean, bt, bw._buf2, bw._sum, bw._st, bw._mean, row,
-                              _ROW_COLS, t, q, snap.dq, self._bt0, WRIST_JOINT,
+            self._tick_kernel(PT, tau, bt, self._buf, self._n, t, q, snap.dq, self._bt0, WRIST_JOINT,
                               snap.tilt if ex.tilt is None else ex.tilt, self._fz - self._fz0, ex.lip_height_m,
                               ex.true_poured_n, float(ex.state), ex.feedback_n, ex.reference_n, ex.wrist_cmd)
         except TypeError:  # a block of another type or layout: the general path
             return False
         wrench = np.asarray(self._wrench_fn(q, tw._mean), dtype=np.float64)
-        np.subtract(wrench, self._ee0, out=row[_S_EE])
+        np.subtract(wrench, self._ee0, out=self._buf[self._n, _S_EE])
         self._n += 1
         if self._phase is Phase.POST_TARGET and t >= self._t_end - _EPS_S:
             self._phase = Phase.DONE

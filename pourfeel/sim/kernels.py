@@ -1185,6 +1185,24 @@ _SIGS["log_tick"] = (_log_tick, tuple(
             _A1, _i8, _f8, _f8, _f8, _f8, _f8, _f8, _f8, _f8) for bt_t in (_i2, _f8)))
 NAMES = tuple(_SIGS)
 
+def _log_tick_packed(PT: np.ndarray, tau: np.ndarray, bt: np.ndarray, buf: np.ndarray, n: int, t: float,
+                     q: np.ndarray, dq: np.ndarray, bt0: np.ndarray, wrist: int, tilt: float, fz: float, lip: float,
+                     true_n: float, state: float, fb: float, ref: float, cmd: float) -> None:
+    """:func:`log_tick` into row ``n`` of ``buf``, with the windows' arrays and the row's column
+    starts read through the table of addresses and shapes ``PT`` (``G_*``): nine arrays fewer to
+    convert per call."""
+    _log_tick_jit(tau, _pv2_jit(PT, G_TBUF), _pv1_jit(PT, G_TSUM), _pi1_jit(PT, G_TST), _pv1_jit(PT, G_TMEAN), bt,
+                  _pv2_jit(PT, G_BBUF), _pv1_jit(PT, G_BSUM), _pi1_jit(PT, G_BST), _pv1_jit(PT, G_BMEAN), buf[n],
+                  _pi1_jit(PT, G_COLS), t, q, dq, bt0, wrist, tilt, fz, lip, true_n, state, fb, ref, cmd)
+
+
+(G_TBUF, G_TSUM, G_TST, G_TMEAN, G_BBUF, G_BSUM, G_BST, G_BMEAN, G_COLS) = range(9)
+G_ARRAYS = 9
+"""The arrays :func:`log_tick_packed` reads through its table: the torque window's ring, sum,
+state and mean, the BioTac window's, the row's column starts."""
+
+
+
 
 # ---------------------------------------------------- the nominal arm's kinematics (EE wrench)
 
@@ -1673,6 +1691,10 @@ _SIGS["world_sense"] = (_world_sense, tuple(
     nt.void(_i8, _i8, _i8, _i8[::1], _f8, _f8, _i8, _f8, _A2, _A2, _i8, _A2, _i8[::1], ld, ld, _A2, _i8, _A3, _i8,
             _A2, _A2, _A2, _i8, nt.boolean, _A1, _A2, _A2, _A1, _i2[:, :, ::1], _A1, _A1) for ld in (_A1, _A1r)))
 _SIGS["rint_many"] = (_rint_many, (nt.void(_A1, _f8, _A1),))
+_log_tick_jit = numba.njit(cache=False, error_model="numpy")(_log_tick)
+_SIGS["log_tick_packed"] = (_log_tick_packed, tuple(
+    nt.void(_i8[::1], _A2, bt_t[:, :, ::1], _A2, _i8, _f8, _A1, _A1, _A1, _i8, _f8, _f8, _f8, _f8, _f8, _f8, _f8, _f8)
+    for bt_t in (_i2, _f8)))
 _world_tick_jit = numba.njit(cache=False, error_model="numpy")(_world_tick)
 _SIGS["world_tick_packed"] = (_world_tick_packed, (nt.void(_i8[::1], _A2, _A1, _A1, _A1),))
 NAMES = tuple(_SIGS)

@@ -994,7 +994,8 @@ class SimCell:
 
     def poured_n_true(self, initial_ml: float) -> float:
         """True weight that has left the source [N]."""
-        return (ml_to_m3(initial_ml) - self.liquid.source_volume) * WATER_DENSITY * GRAVITY
+        # (the liquid's source volume read from its state vector directly: Liquid.source_volume)
+        return (ml_to_m3(initial_ml) - float(self.liquid._S[kernels.L_V])) * WATER_DENSITY * GRAVITY
 
     def lip_height_above_receiver(self, q: np.ndarray, received_n: float) -> float:
         """Nominal lip height above the receiver's liquid surface [m]: lip from the nominal
