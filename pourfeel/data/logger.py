@@ -26,6 +26,7 @@ references to the latest sample blocks.
 
 from __future__ import annotations
 
+import copy
 import enum
 import json
 import math
@@ -412,6 +413,14 @@ class PourLogger:
         self._n += 1
         if phase is Phase.POST_TARGET and t >= self._t_end - _EPS_S:
             self._phase = Phase.DONE
+
+    def __deepcopy__(self, memo: dict) -> PourLogger:
+        """A copy with windows of its own (the kernel's table of their addresses is made again)."""
+        new = type(self).__new__(type(self))
+        memo[id(self)] = new
+        new.__dict__.update({k: copy.deepcopy(v, memo) for k, v in self.__dict__.items() if k != "_tick_PT"})
+        new._tick_PT = None
+        return new
 
     def _fused_tick(self, snap: SensorSnapshot, extras: TickExtras | Mapping[str, float] | None, t: float) -> bool:
         """A row-writing tick in one compiled call (:func:`pourfeel.sim.kernels.log_tick`: both

@@ -429,9 +429,7 @@ class SimCell:
         # themselves never move
         self._mj_step = kernels.mj_step_address()
         self._substep_kernel = kernels.kernel("substeps") if self._mj_step is not None else None
-        self._m_addr, self._d_addr = int(m._address), int(d._address)
-        self._v = _Views(d.ctrl, d.sensordata, d.qpos, d.qvel, d.site_xmat, d.site_xpos, d.xipos, d.xfrc_applied,
-                         m.body_mass, m.body_ipos, m.body_inertia)
+        self._bind_views()
 
         # model handles
         self._liquid_body = m.body("liquid").id
@@ -539,6 +537,31 @@ class SimCell:
         self._zq = self._zdq = _NO_Z
         self._z_i = _STATE_BLOCK
         self._sense_setup()
+
+    def _bind_views(self) -> None:
+        """The structs' addresses and the views of their arrays that a tick uses."""
+        m, d = self.model, self.data
+        self._m_addr, self._d_addr = int(m._address), int(d._address)
+        self._v = _Views(d.ctrl, d.sensordata, d.qpos, d.qvel, d.site_xmat, d.site_xpos, d.xipos, d.xfrc_applied,
+                         m.body_mass, m.body_ipos, m.body_inertia)
+
+    def __deepcopy__(self, memo: dict) -> SimCell:
+        """A copy that runs on its own model, data and sensor state: the addresses and views the
+        compiled tick and sensing read are made again for the copy's arrays."""
+        new = type(self).__new__(type(self))
+        memo[id(self)] = new
+        for fn in list(kernels._ready.values()):  # the compiled kernels are shared, not copied
+            memo.setdefault(id(fn), fn)
+        skip = {"_v", "_sense_arrays", "_PT", "_tick_arrays", "_tick_PT", "_tick_args", "_tick_parcels",
+                "_tick_bufs", "_bending"}
+        new.__dict__.update({k: copy.deepcopy(v, memo) for k, v in self.__dict__.items() if k not in skip})
+        new._bind_views()
+        new._bending = (JointBending(new.model, new.data, new.arm.joint_names) if self._bending is not None
+                        else None)
+        new._tick_PT = new._tick_parcels = new._tick_bufs = None
+        new._tick_args = ()
+        new._sense_setup()
+        return new
 
     # -- set-up ---------------------------------------------------------------------------------
 
