@@ -19,7 +19,16 @@ Python's, not the arithmetic's (``benchmarks/bench_sim.py`` measures both):
 * :func:`window_push`, :func:`ring_push` and :func:`log_row`: the 100 Hz logger's window means
   and its row; :func:`log_tick`: a logging tick's two ring pushes and its row in one call;
 * :func:`ee_kinematics`: the nominal arm's kinematics, Jacobian and factored J J^T for the
-  end-effector wrench (MuJoCo's C functions called directly, like ``mj_step`` above).
+  end-effector wrench (MuJoCo's C functions called directly, like ``mj_step`` above);
+* :func:`world_tick` (:func:`world_tick_packed`) and :func:`world_sense`: a whole control tick of
+  ``SimCell`` in two calls, the first the servo, the physics steps, the liquid and its load on
+  the cup, the second every sensor's block and the measured joint state, each composed of the
+  kernels above (compiled into it) plus the few lines of Python arithmetic between them, written
+  with the same operations (CPython's own ``math.hypot``: :func:`py_hypot`); their fixed arrays
+  arrive as one table of addresses and shapes, since numba converts each array argument on
+  every call (~0.07 us each); :func:`log_tick_packed` the same for :func:`log_tick`;
+* :func:`noise_block` and :func:`lfilter`: the torque sensors' white plus coloured noise and the
+  F/T plate's low-pass over a block of pre-drawn normals, scipy's filter loop in scipy's order.
 
 The sensor classes keep their state in preallocated arrays and pass them in; the kernels write
 into them. ``exp``/``tanh``/``sin`` come from the C library here and from numpy's own vector
@@ -1180,9 +1189,6 @@ def _log_tick(tau: np.ndarray, tbuf: np.ndarray, tsum: np.ndarray, tst: np.ndarr
     row[cols[15]] = cmd
 
 
-_SIGS["log_tick"] = (_log_tick, tuple(
-    nt.void(_A2, _A2, _A1, _i8[::1], _A1, bt_t[:, :, ::1], _A2, _A1, _i8[::1], _A1, _A1, _i8[::1], _f8, _A1, _A1,
-            _A1, _i8, _f8, _f8, _f8, _f8, _f8, _f8, _f8, _f8) for bt_t in (_i2, _f8)))
 NAMES = tuple(_SIGS)
 
 def _log_tick_packed(PT: np.ndarray, tau: np.ndarray, bt: np.ndarray, buf: np.ndarray, n: int, t: float,
@@ -1510,9 +1516,6 @@ _py_hypot_jit = numba.njit(cache=False, error_model="numpy")(_py_hypot)
 _liquid_step_jit = numba.njit(cache=False, error_model="numpy")(_liquid_step)
 """Pieces of :func:`world_tick` (compiled into it)."""
 
-_SIGS["world_tick"] = (_world_tick, (nt.void(
-    _i8, _i8, _i8, _A1, _A1, _i8[::1], _A1, _A1, _i8[::1], _A2, _A1, _A1, _A2, _A2, _A1, _A2, _A2, _A2,
-    _A1, _A1, _A1, _A2, _A2, _A3, _A1, _A1, _A2, _A1, _A1, _A1, _A1, _A1, _A1),))
 _SIGS["py_hypot_many"] = (_py_hypot_many, (nt.void(_A1, _A1, _A1),))
 _SIGS["acos_many"] = (_acos_many, (nt.void(_A1, _A1),))
 _SIGS["matvec3_many"] = (_matvec3_many, (nt.void(_A2, _A2, _A2),))
