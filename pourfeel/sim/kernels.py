@@ -19,7 +19,16 @@ Python's, not the arithmetic's (``benchmarks/bench_sim.py`` measures both):
 * :func:`window_push`, :func:`ring_push` and :func:`log_row`: the 100 Hz logger's window means
   and its row; :func:`log_tick`: a logging tick's two ring pushes and its row in one call;
 * :func:`ee_kinematics`: the nominal arm's kinematics, Jacobian and factored J J^T for the
-  end-effector wrench (MuJoCo's C functions called directly, like ``mj_step`` above).
+  end-effector wrench (MuJoCo's C functions called directly, like ``mj_step`` above);
+* :func:`world_tick` (:func:`world_tick_packed`) and :func:`world_sense`: a whole control tick of
+  ``SimCell`` in two calls, the first the servo, the physics steps, the liquid and its load on
+  the cup, the second every sensor's block and the measured joint state, each composed of the
+  kernels above (compiled into it) plus the few lines of Python arithmetic between them, written
+  with the same operations (CPython's own ``math.hypot``: :func:`py_hypot`); their fixed arrays
+  arrive as one table of addresses and shapes, since numba converts each array argument on
+  every call (~0.07 us each); :func:`log_tick_packed` the same for :func:`log_tick`;
+* :func:`noise_block` and :func:`lfilter`: the torque sensors' white plus coloured noise and the
+  F/T plate's low-pass over a block of pre-drawn normals, scipy's filter loop in scipy's order.
 
 The sensor classes keep their state in preallocated arrays and pass them in; the kernels write
 into them. ``exp``/``tanh``/``sin`` come from the C library here and from numpy's own vector
@@ -1180,10 +1189,25 @@ def _log_tick(tau: np.ndarray, tbuf: np.ndarray, tsum: np.ndarray, tst: np.ndarr
     row[cols[15]] = cmd
 
 
-_SIGS["log_tick"] = (_log_tick, tuple(
-    nt.void(_A2, _A2, _A1, _i8[::1], _A1, bt_t[:, :, ::1], _A2, _A1, _i8[::1], _A1, _A1, _i8[::1], _f8, _A1, _A1,
-            _A1, _i8, _f8, _f8, _f8, _f8, _f8, _f8, _f8, _f8) for bt_t in (_i2, _f8)))
 NAMES = tuple(_SIGS)
+
+def _log_tick_packed(PT: np.ndarray, tau: np.ndarray, bt: np.ndarray, buf: np.ndarray, n: int, t: float,
+                     q: np.ndarray, dq: np.ndarray, bt0: np.ndarray, wrist: int, tilt: float, fz: float, lip: float,
+                     true_n: float, state: float, fb: float, ref: float, cmd: float) -> None:
+    """:func:`log_tick` into row ``n`` of ``buf``, with the windows' arrays and the row's column
+    starts read through the table of addresses and shapes ``PT`` (``G_*``): nine arrays fewer to
+    convert per call."""
+    _log_tick_jit(tau, _pv2_jit(PT, G_TBUF), _pv1_jit(PT, G_TSUM), _pi1_jit(PT, G_TST), _pv1_jit(PT, G_TMEAN), bt,
+                  _pv2_jit(PT, G_BBUF), _pv1_jit(PT, G_BSUM), _pi1_jit(PT, G_BST), _pv1_jit(PT, G_BMEAN), buf[n],
+                  _pi1_jit(PT, G_COLS), t, q, dq, bt0, wrist, tilt, fz, lip, true_n, state, fb, ref, cmd)
+
+
+(G_TBUF, G_TSUM, G_TST, G_TMEAN, G_BBUF, G_BSUM, G_BST, G_BMEAN, G_COLS) = range(9)
+G_ARRAYS = 9
+"""The arrays :func:`log_tick_packed` reads through its table: the torque window's ring, sum,
+state and mean, the BioTac window's, the row's column starts."""
+
+
 
 
 # ---------------------------------------------------- the nominal arm's kinematics (EE wrench)
@@ -1280,6 +1304,459 @@ def mj_function_address(name: str) -> int | None:
                 continue
         _MJ_FN[name] = addr
     return _MJ_FN[name]
+
+
+
+# ------------------------------------------------------------ the world's physics tick, fused
+
+_T27 = 134217729.0  # 2**27 + 1: Veltkamp's splitting constant
+
+
+def _py_hypot(x: float, y: float) -> float:
+    """``math.hypot(x, y)`` as CPython 3.10 and 3.11 compute it (their ``vector_norm``: scaling by
+    a power of two, Veltkamp splitting, three compensated sums and one correction step), which
+    the C library's ``hypot`` does not reproduce in the last bit. The world checks it against
+    ``math.hypot`` before it uses it (``pourfeel.sim.world``)."""
+    ax = abs(x)
+    ay = abs(y)
+    mx = 0.0
+    if ax > mx:
+        mx = ax
+    if ay > mx:
+        mx = ay
+    if math.isinf(mx):
+        return mx
+    if math.isnan(ax) or math.isnan(ay):
+        return math.nan
+    if mx == 0.0:
+        return mx
+    _, max_e = math.frexp(mx)
+    csum = 1.0
+    frac1 = 0.0
+    if max_e < -1023:  # subnormal: divide by the largest instead of scaling
+        for v in (ax, ay):
+            v = v / mx
+            v = v * v
+            old = csum
+            csum += v
+            frac1 += (old - csum) + v
+        return mx * math.sqrt(csum - 1.0 + frac1)
+    scale = math.ldexp(1.0, -max_e)
+    frac2 = 0.0
+    frac3 = 0.0
+    for v in (ax, ay):
+        v = v * scale
+        t = v * _T27
+        hi = t - (t - v)
+        lo = v - hi
+        v = hi * hi
+        old = csum
+        csum += v
+        frac1 += (old - csum) + v
+        v = 2.0 * hi * lo
+        old = csum
+        csum += v
+        frac2 += (old - csum) + v
+        frac3 += lo * lo
+    h = math.sqrt(csum - 1.0 + (frac1 + frac2 + frac3))
+    t = h * _T27
+    hi = t - (t - h)
+    lo = h - hi
+    v = -hi * hi
+    old = csum
+    csum += v
+    frac1 += (old - csum) + v
+    v = -2.0 * hi * lo
+    old = csum
+    csum += v
+    frac2 += (old - csum) + v
+    v = -lo * lo
+    old = csum
+    csum += v
+    frac3 += (old - csum) + v
+    v = csum - 1.0 + (frac1 + frac2 + frac3)
+    return (h + v / (2.0 * h)) / scale
+
+
+def _py_hypot_many(x: np.ndarray, y: np.ndarray, out: np.ndarray) -> None:
+    """:func:`py_hypot` of each pair (for the world's check against ``math.hypot``)."""
+    for i in range(x.shape[0]):
+        out[i] = _py_hypot_jit(x[i], y[i])
+
+
+def _acos_many(x: np.ndarray, out: np.ndarray) -> None:
+    """``math.acos`` of each element, as compiled code computes it (for the same check)."""
+    for i in range(x.shape[0]):
+        out[i] = math.acos(x[i])
+
+
+def _matvec3_many(R: np.ndarray, f: np.ndarray, out: np.ndarray) -> None:
+    """:func:`world_tick`'s 3 x 3 matrix times 3-vector for each row of ``R`` (k, 9) and ``f``
+    (k, 3) (for the world's check against numpy's ``R @ f``)."""
+    for k in range(R.shape[0]):
+        for i in range(3):
+            out[k, i] = _fma(R[k, 3 * i + 2], f[k, 2], _fma(R[k, 3 * i], f[k, 0], R[k, 3 * i + 1] * f[k, 1]))
+
+
+# World tick state X, constants C and indices I (see world_tick)
+(X_CMD, X_LAGGED, X_OMEGA, X_PREV, X_Q7, X_JW, X_JD, X_THETA, X_DELAY) = range(9)
+"""The wrist command, its lagged value, the limited velocity, the previous tick's, the wrist target,
+the previous ramp's start and delay, the tilt (out), this tick's command delay (in)."""
+X_SIZE = 9
+(C_LAG, C_SIGN, C_VMAX, C_AMAX, C_DT, C_KVKP, C_RIN) = range(7)
+C_SIZE = 7
+(I_WRIST, I_CUPSITE, I_LIPSITE, I_V7, I_LIQBODY, I_CUPBODY, I_JITTER) = range(7)
+I_SIZE = 7
+
+
+def _world_tick(mj_step: int, model: int, data: int, X: np.ndarray, C: np.ndarray, I: np.ndarray,
+                ctrl: np.ndarray, sens: np.ndarray, tau_adr: np.ndarray, sub: np.ndarray, w_sub: np.ndarray,
+                qvel: np.ndarray, site_xmat: np.ndarray, site_xpos: np.ndarray, body_mass: np.ndarray,
+                body_ipos: np.ndarray, body_inertia: np.ndarray, xfrc: np.ndarray, S: np.ndarray, K: np.ndarray,
+                zh: np.ndarray, P: np.ndarray, V: np.ndarray, D: np.ndarray, ret: np.ndarray, weir: np.ndarray,
+                ext: np.ndarray, CT: np.ndarray, load: np.ndarray, impact: np.ndarray, landed: np.ndarray,
+                scratch: np.ndarray, out: np.ndarray) -> None:
+    """``SimCell._physics_tick`` in one call, the same operations in the same order (bit for bit):
+    the wrist command through the servo lag and the speed and acceleration limits (state ``X``,
+    constants ``C``), its ramp over the tick (with the command's delay ``X[X_DELAY]`` [s] when
+    ``I[I_JITTER]``: :func:`pourfeel.sim.world.jittered_ramp`), the physics steps
+    (:func:`substeps`, :func:`substeps_profile`), the tilt and the pour direction from the
+    cup's frame (Python's ``max``/``min``, ``math.acos`` and CPython's ``math.hypot``:
+    :func:`py_hypot`), :func:`liquid_step` (``S`` ... ``out`` its arguments), and the water's
+    mass, centre of mass, inertia and the force it does not carry into the model (the force
+    turned by the cup's frame as OpenBLAS's ``dgemv`` does it on x86-64 with FMA; the world
+    checks that before it uses this). ``X[X_THETA]`` receives the tilt."""
+    dt = C[C_DT]
+    X[X_LAGGED] += C[C_LAG] * (C[C_SIGN] * X[X_CMD] - X[X_LAGGED])
+    vmax = C[C_VMAX]
+    w = X[X_LAGGED]
+    w = w if not -vmax > w else -vmax  # max(w, -vmax)
+    w = vmax if vmax < w else w  # min(., vmax)
+    dw = C[C_AMAX] * dt
+    lo = X[X_OMEGA] - dw
+    hi = X[X_OMEGA] + dw
+    w = lo if lo > w else w
+    w = hi if hi < w else w
+    X[X_OMEGA] = w
+    n = sub.shape[0] - 1
+    w0 = X[X_PREV]
+    X[X_PREV] = w
+    for j in range(sub.shape[1]):
+        sub[0, j] = sub[n, j]
+    h = dt / n
+    kvkp = C[C_KVKP]
+    q7 = X[X_Q7]
+    wrist = I[I_WRIST]
+    if I[I_JITTER]:
+        delay = X[X_DELAY]
+        w_prev = X[X_JW]
+        d_prev = X[X_JD]
+        for k in range(n):
+            t = (k + 1) * h
+            if t < delay:
+                a = (t + dt - d_prev) / dt
+                w_sub[k] = w_prev + (w0 - w_prev) * (a if a < 1.0 else 1.0)
+            else:
+                a = (t - delay) / dt
+                w_sub[k] = w0 + (w - w0) * (a if a < 1.0 else 1.0)
+        X[X_JW] = w0
+        X[X_JD] = delay
+        for k in range(1, n + 1):
+            wk = w_sub[k - 1]
+            q7 += wk * h
+            ctrl[wrist] = q7 + kvkp * wk
+            _call_mj(mj_step, model, data)
+            for j in range(tau_adr.shape[0]):
+                sub[k, j] = sens[tau_adr[j]]
+    else:
+        dwk = (w - w0) / n
+        for k in range(1, n + 1):
+            wk = w0 + dwk * k
+            q7 += wk * h
+            ctrl[wrist] = q7 + kvkp * wk
+            _call_mj(mj_step, model, data)
+            for j in range(tau_adr.shape[0]):
+                sub[k, j] = sens[tau_adr[j]]
+    X[X_Q7] = q7
+    cs = I[I_CUPSITE]
+    zc = site_xmat[cs, 8]
+    cos_t = zc if zc < 1.0 else 1.0  # min(1.0, zc)
+    cos_t = cos_t if cos_t > -1.0 else -1.0  # max(-1.0, .)
+    theta = math.acos(cos_t)
+    px = site_xmat[cs, 4]
+    py = -site_xmat[cs, 1]
+    nx = _py_hypot_jit(px, py)
+    if nx == 0.0:
+        nx = 1.0
+    ls = I[I_LIPSITE]
+    _liquid_step_jit(S, K, zh, P, V, D, ret, weir, ext, CT, dt, theta, C[C_SIGN] * qvel[I[I_V7]],
+                     site_xpos[ls, 0], site_xpos[ls, 1], site_xpos[ls, 2], px / nx, py / nx, load, impact, landed,
+                     scratch, out)
+    X[X_THETA] = theta
+    # the water's load on the cup (SimCell._set_liquid_load)
+    b = I[I_LIQBODY]
+    mass = out[O_MASS]
+    mass = 1e-6 if 1e-6 > mass else mass  # max(mass, 1e-6)
+    body_mass[b] = mass
+    body_ipos[b, 0] = out[O_COMX]
+    body_ipos[b, 1] = out[O_COMY]
+    body_ipos[b, 2] = out[O_COMZ]
+    r = C[C_RIN]
+    ii = 0.25 * mass * r * r
+    body_inertia[b, 0] = ii
+    body_inertia[b, 1] = ii
+    body_inertia[b, 2] = 2 * ii
+    fx, fy, fz = out[O_FX], out[O_FY], out[O_FZ]
+    cb = I[I_CUPBODY]
+    for i in range(3):
+        xfrc[cb, i] = _fma(site_xmat[cs, 3 * i + 2], fz, _fma(site_xmat[cs, 3 * i], fx, site_xmat[cs, 3 * i + 1] * fy))
+
+
+_py_hypot_jit = numba.njit(cache=False, error_model="numpy")(_py_hypot)
+_liquid_step_jit = numba.njit(cache=False, error_model="numpy")(_liquid_step)
+"""Pieces of :func:`world_tick` (compiled into it)."""
+
+_SIGS["py_hypot_many"] = (_py_hypot_many, (nt.void(_A1, _A1, _A1),))
+_SIGS["acos_many"] = (_acos_many, (nt.void(_A1, _A1),))
+_SIGS["matvec3_many"] = (_matvec3_many, (nt.void(_A2, _A2, _A2),))
+NAMES = tuple(_SIGS)
+
+
+
+# ------------------------------------------------------------------ the world's sensing, fused
+
+
+@intrinsic
+def _f8_at(typingctx: Any, addr: Any) -> Any:
+    """The address ``addr`` (an integer) as a ``double *``."""
+    if not isinstance(addr, nt.Integer):
+        return None
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        return builder.inttoptr(args[0], ir.DoubleType().as_pointer())
+
+    return nt.CPointer(nt.float64)(addr), codegen
+
+
+@intrinsic
+def _i8_at(typingctx: Any, addr: Any) -> Any:
+    """The address ``addr`` (an integer) as an ``int64_t *``."""
+    if not isinstance(addr, nt.Integer):
+        return None
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        return builder.inttoptr(args[0], ir.IntType(64).as_pointer())
+
+    return nt.CPointer(nt.int64)(addr), codegen
+
+
+def _pv1(PT: np.ndarray, k: int) -> np.ndarray:
+    return numba.carray(_f8_at(PT[4 * k]), (PT[4 * k + 1],))
+
+
+def _pv2(PT: np.ndarray, k: int) -> np.ndarray:
+    return numba.carray(_f8_at(PT[4 * k]), (PT[4 * k + 1], PT[4 * k + 2]))
+
+
+def _pv3(PT: np.ndarray, k: int) -> np.ndarray:
+    return numba.carray(_f8_at(PT[4 * k]), (PT[4 * k + 1], PT[4 * k + 2], PT[4 * k + 3]))
+
+
+def _pi1(PT: np.ndarray, k: int) -> np.ndarray:
+    return numba.carray(_i8_at(PT[4 * k]), (PT[4 * k + 1],))
+
+
+# The arrays world_sense reads through PT (their addresses and shapes, packed once by the world:
+# arrays that are made once and never replaced), then its integer flags.
+(W_QPOS, W_QVEL, W_QADR, W_VADR, W_CFRC, W_SCOM, W_XANCHOR, W_XMAT, W_JID, W_BODY, W_ROOT, W_PERP, W_BEND,
+ W_MS, W_INTERP, W_TAUSUB, W_TP, W_TKR, W_TE, W_TZ, W_FSTATE, W_FSCRATCH, W_FLAST, W_FOXY, W_SXMAT, W_SXPOS,
+ W_XIPOS, W_XFRC, W_BMASS, W_HELD, W_HIST, W_FC, W_LOADS, W_GK, W_BQ, W_BK, W_BU, W_SLOW, W_CST, W_NS) = range(40)
+W_ARRAYS = 40
+(F_BEND, F_TFLAGS, F_TACTILE, F_QNOISE, F_QSTEP, F_DQNOISE, F_DQSTEP) = range(7)
+F_SIZE = 7
+(NS_QNOISE, NS_QSTEP, NS_DQNOISE, NS_DQSTEP, NS_MCUP, NS_DT, NS_G, NS_LOCX, NS_LOCY) = range(9)
+NS_SIZE = 9
+
+
+def _world_sense(rne: int, model: int, data: int, PT: np.ndarray, t0: float, t: float, ki: int, kf: float,
+                 knots: np.ndarray, noise: np.ndarray, npos: int, G: np.ndarray, idx: np.ndarray, load: np.ndarray,
+                 lxy: np.ndarray, rows: np.ndarray, rpos: int, bt_rows: np.ndarray, bpos: int, drift: np.ndarray,
+                 zq: np.ndarray, zdq: np.ndarray, zpos: int, measure: bool, tau_t: np.ndarray, tau: np.ndarray,
+                 ft: np.ndarray, ft_t: np.ndarray, bt: np.ndarray, q: np.ndarray, dq: np.ndarray) -> None:
+    """``SimCell._sense`` in one call, the same operations in the same order as the kernels and
+    the numpy it replaces (bit for bit): the true joint state, the bending moments (MuJoCo's C
+    ``mj_rnePostConstraint`` at address ``rne``, then :func:`bending`), the 1 kHz sample times
+    ``t0 + ms`` and the torque block (:func:`torque_block`, drift knots ``ki``, ``kf``, noise rows
+    from ``npos``), the F/T plate's block (:func:`plate_block`, its matrix ``G`` and output rows
+    ``idx``, the load ``load`` at the landing point ``lxy`` (NaN: the receiver's axis), rows from
+    ``rpos``), the fingertip loads and the electrodes (:func:`held_wrench_split`,
+    :func:`electrodes`, into ``bt[0]``), and with ``measure`` the measured joint state (noise rows
+    ``zq[zpos]``, ``zdq[zpos]`` scaled, then the encoder steps: ``rint(x / step) * step``) in
+    ``q``, ``dq``. ``PT``: the addresses and shapes of the arrays that never change (``W_*``),
+    then the flags (``F_*``)."""
+    fl = 4 * W_ARRAYS
+    qpos = _pv1_jit(PT, W_QPOS)
+    qvel = _pv1_jit(PT, W_QVEL)
+    qadr = _pi1_jit(PT, W_QADR)
+    vadr = _pi1_jit(PT, W_VADR)
+    nj = qadr.shape[0]
+    for j in range(nj):
+        q[j] = qpos[qadr[j]]
+        dq[j] = qvel[vadr[j]]
+    bend = _pv2_jit(PT, W_BEND)
+    if PT[fl + F_BEND]:
+        _call_mj(rne, model, data)
+        _bending_jit(_pv2_jit(PT, W_CFRC), _pv2_jit(PT, W_SCOM), _pv2_jit(PT, W_XANCHOR), _pv2_jit(PT, W_XMAT),
+                     _pi1_jit(PT, W_JID), _pi1_jit(PT, W_BODY), _pi1_jit(PT, W_ROOT), _pv3_jit(PT, W_PERP), bend)
+    ms = _pv1_jit(PT, W_MS)
+    for s in range(ms.shape[0]):
+        tau_t[s] = t0 + ms[s]
+    _torque_block_jit(_pv2_jit(PT, W_INTERP), _pv2_jit(PT, W_TAUSUB), _pv2_jit(PT, W_TP), _pv1_jit(PT, W_TKR), q, dq,
+                      knots, ki, kf, noise, npos, tau, _pv2_jit(PT, W_TE), _pv2_jit(PT, W_TZ), bend,
+                      PT[fl + F_TFLAGS])
+    NS = _pv1_jit(PT, W_NS)
+    oxy = _pv2_jit(PT, W_FOXY)
+    if math.isnan(lxy[0]):
+        oxy[0, 0] = 0.0
+        oxy[0, 1] = 0.0
+    else:
+        oxy[0, 0] = lxy[0] - NS[NS_LOCX]
+        oxy[0, 1] = lxy[1] - NS[NS_LOCY]
+    _plate_block_jit(G, _pv2_jit(PT, W_FSTATE), _pv2_jit(PT, W_FSCRATCH), load, oxy, rows, rpos, tau_t, idx, ft, ft_t,
+                     _pv1_jit(PT, W_FLAST))
+    if PT[fl + F_TACTILE]:
+        loads = _pv1_jit(PT, W_LOADS)
+        _held_wrench_split_jit(_pv2_jit(PT, W_SXMAT), _pv2_jit(PT, W_SXPOS), _pv2_jit(PT, W_XIPOS),
+                               _pv2_jit(PT, W_XFRC), _pv1_jit(PT, W_BMASS), _pi1_jit(PT, W_HELD), NS[NS_MCUP],
+                               NS[NS_DT], NS[NS_G], _pv1_jit(PT, W_HIST), _pv1_jit(PT, W_FC), loads)
+        _electrodes_jit(loads, True, t, bt_rows, bpos, drift, _pv2_jit(PT, W_GK), _pv2_jit(PT, W_BQ),
+                        _pv1_jit(PT, W_BK), _pv2_jit(PT, W_BU), _pv2_jit(PT, W_SLOW), _pv1_jit(PT, W_CST), bt[0])
+    if measure:
+        qn, qs, dqn, dqs = NS[NS_QNOISE], NS[NS_QSTEP], NS[NS_DQNOISE], NS[NS_DQSTEP]
+        for j in range(nj):
+            x = q[j]
+            if PT[fl + F_QNOISE]:
+                x = x + zq[zpos, j] * qn
+            if PT[fl + F_QSTEP]:
+                x = np.rint(x / qs) * qs
+            q[j] = x
+            x = dq[j]
+            if PT[fl + F_DQNOISE]:
+                x = x + zdq[zpos, j] * dqn
+            if PT[fl + F_DQSTEP]:
+                x = np.rint(x / dqs) * dqs
+            dq[j] = x
+
+
+# The arrays world_tick_packed reads through PT (as world_sense's W_*), then the addresses of
+# mj_step, the model and the data.
+(T_X, T_C, T_I, T_CTRL, T_SENS, T_TAUADR, T_SUB, T_WSUB, T_QVEL, T_SXMAT, T_SXPOS, T_BMASS, T_BIPOS, T_BINERTIA,
+ T_XFRC, T_S, T_K, T_ZH, T_V, T_D, T_RET, T_WEIR, T_EXT, T_CT, T_SCRATCH, T_OUT) = range(26)
+T_ARRAYS = 26
+
+
+def _world_tick_packed(PT: np.ndarray, P: np.ndarray, load: np.ndarray, impact: np.ndarray,
+                       landed: np.ndarray) -> None:
+    """:func:`world_tick` with its fixed arrays read through the table of addresses and shapes
+    ``PT`` (``T_*``; then mj_step's, the model's and the data's addresses): five arguments to
+    convert per call instead of thirty-four. ``P`` (the parcels, which grow) and the load buffers
+    are passed."""
+    e = 4 * T_ARRAYS
+    _world_tick_jit(PT[e], PT[e + 1], PT[e + 2], _pv1_jit(PT, T_X), _pv1_jit(PT, T_C), _pi1_jit(PT, T_I),
+                    _pv1_jit(PT, T_CTRL), _pv1_jit(PT, T_SENS), _pi1_jit(PT, T_TAUADR), _pv2_jit(PT, T_SUB),
+                    _pv1_jit(PT, T_WSUB), _pv1_jit(PT, T_QVEL), _pv2_jit(PT, T_SXMAT), _pv2_jit(PT, T_SXPOS),
+                    _pv1_jit(PT, T_BMASS), _pv2_jit(PT, T_BIPOS), _pv2_jit(PT, T_BINERTIA), _pv2_jit(PT, T_XFRC),
+                    _pv1_jit(PT, T_S), _pv1_jit(PT, T_K), _pv1_jit(PT, T_ZH), P, _pv2_jit(PT, T_V), _pv3_jit(PT, T_D),
+                    _pv1_jit(PT, T_RET), _pv1_jit(PT, T_WEIR), _pv2_jit(PT, T_EXT), _pv1_jit(PT, T_CT), load, impact,
+                    landed, _pv1_jit(PT, T_SCRATCH), _pv1_jit(PT, T_OUT))
+
+
+def _rint_many(x: np.ndarray, step: float, out: np.ndarray) -> None:
+    """``rint(x / step) * step`` of each element as :func:`world_sense` computes it (for the world's
+    check against numpy's)."""
+    for i in range(x.shape[0]):
+        out[i] = np.rint(x[i] / step) * step
+
+
+_pv1_jit = numba.njit(cache=False)(_pv1)
+_pv2_jit = numba.njit(cache=False)(_pv2)
+_pv3_jit = numba.njit(cache=False)(_pv3)
+_pi1_jit = numba.njit(cache=False)(_pi1)
+_bending_jit = numba.njit(cache=False, error_model="numpy")(_bending)
+_torque_block_jit = numba.njit(cache=False, error_model="numpy")(_torque_block)
+_plate_block_jit = numba.njit(cache=False, error_model="numpy")(_plate_block)
+_held_wrench_split_jit = numba.njit(cache=False, error_model="numpy")(_held_wrench_split)
+_electrodes_jit = numba.njit(cache=False, error_model="numpy")(_electrodes)
+"""Pieces of :func:`world_sense` (compiled into it)."""
+
+_A1r = nt.Array(nt.float64, 1, "C", readonly=True)
+_SIGS["world_sense"] = (_world_sense, tuple(
+    nt.void(_i8, _i8, _i8, _i8[::1], _f8, _f8, _i8, _f8, _A2, _A2, _i8, _A2, _i8[::1], ld, ld, _A2, _i8, _A3, _i8,
+            _A2, _A2, _A2, _i8, nt.boolean, _A1, _A2, _A2, _A1, _i2[:, :, ::1], _A1, _A1) for ld in (_A1, _A1r)))
+_SIGS["rint_many"] = (_rint_many, (nt.void(_A1, _f8, _A1),))
+_log_tick_jit = numba.njit(cache=False, error_model="numpy")(_log_tick)
+_SIGS["log_tick_packed"] = (_log_tick_packed, tuple(
+    nt.void(_i8[::1], _A2, bt_t[:, :, ::1], _A2, _i8, _f8, _A1, _A1, _A1, _i8, _f8, _f8, _f8, _f8, _f8, _f8, _f8, _f8)
+    for bt_t in (_i2, _f8)))
+_world_tick_jit = numba.njit(cache=False, error_model="numpy")(_world_tick)
+_SIGS["world_tick_packed"] = (_world_tick_packed, (nt.void(_i8[::1], _A2, _A1, _A1, _A1),))
+NAMES = tuple(_SIGS)
+
+
+
+# ------------------------------------------------------------------------ noise block filters
+
+
+def _lfilter(b: np.ndarray, a: np.ndarray, x: np.ndarray, z: np.ndarray, y: np.ndarray) -> None:
+    """``scipy.signal.lfilter(b, a, x, axis=0, zi=z)`` of each column of ``x`` (n, c) into ``y``,
+    the same operations in the same order as scipy's direct form II transposed loop (bit for
+    bit): ``b``, ``a`` of one length L >= 2 (zero-padded), ``a[0] == 1``; ``z`` (L - 1, c) the
+    delays, advanced in place (scipy's final ``zf``)."""
+    L = b.shape[0]
+    n = x.shape[0]
+    for col in range(x.shape[1]):
+        for k in range(n):
+            xn = x[k, col]
+            yn = z[0, col] + b[0] * xn
+            for m in range(L - 2):
+                z[m, col] = z[m + 1, col] + xn * b[m + 1] - yn * a[m + 1]
+            z[L - 2, col] = xn * b[L - 1] - yn * a[L - 1]
+            y[k, col] = yn
+
+
+def _noise_block(wn: np.ndarray, scale: np.ndarray, cn: np.ndarray, drive: np.ndarray, a: np.ndarray,
+                 state: np.ndarray, z: np.ndarray, out: np.ndarray) -> None:
+    """A block of the torque sensors' noise, white plus coloured, into ``out`` (rows, j): the
+    white normals ``wn`` (rows, j) times ``scale`` (j,), plus the sum over the components c of
+    the AR(1) filter ``y[k] = a_c y[k - 1] + x[k]`` of the normals ``cn[c]`` (rows, j) times
+    ``drive[c]``, in scipy's ``lfilter([1], [1, -a_c], x, zi=a_c state[c])`` operations, leaving
+    each component's last output in ``state[c]`` (c, j); ``z`` (c, j) scratch. The same
+    operations in the same order as ``sensors._white`` plus ``sensors._colored`` (bit for bit)."""
+    rows = wn.shape[0]
+    nc = cn.shape[0]
+    nj = wn.shape[1]
+    for c in range(nc):
+        for j in range(nj):
+            z[c, j] = a[c] * state[c, j]
+    for k in range(rows):
+        for j in range(nj):
+            out[k, j] = 0.0
+        for c in range(nc):
+            am = -a[c]
+            for j in range(nj):
+                x = cn[c, k, j] * drive[c, j]
+                y = z[c, j] + 1.0 * x
+                z[c, j] = x * 0.0 - y * am
+                state[c, j] = y
+                out[k, j] = out[k, j] + y
+        for j in range(nj):
+            out[k, j] = wn[k, j] * scale[j] + out[k, j]
+
+
+_SIGS["lfilter"] = (_lfilter, (nt.void(_A1, _A1, _A2, _A2, _A2),))
+_SIGS["noise_block"] = (_noise_block, (nt.void(_A2, _A1, _A3, _A2, _A1, _A2, _A2, _A2),))
+
+NAMES = tuple(_SIGS)
 
 
 __all__ = ["BT_K_SIZE", "LOAD_FIELDS", "NAMES", "TORQUE_CROSSTALK", "TORQUE_EXTRA", "TORQUE_HEATING",

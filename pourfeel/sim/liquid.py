@@ -346,6 +346,26 @@ def _maybe(i: int, doc: str) -> property:
     return property(get, set_, doc=doc)
 
 
+def _hinge_table(container: Container) -> tuple[float, np.ndarray]:
+    """The hinge height of the upright-equivalent pendulum vs volume on a uniform grid of 201
+    volumes: ``(volume step [m^3], heights [m])``, a property of the container alone (computed
+    once per container and kept on it; the liquids share the array and only read it)."""
+    tab = getattr(container, "_liquid_hinge_table", None)
+    if tab is None:
+        n = 201
+        dv = container.total_volume / (n - 1)
+        H = container.height
+        zh = []
+        for j in range(n):
+            vol = max(j * dv, 1e-3 * container.total_volume)
+            depth = container.upright_fill_height(vol)
+            _, _, length, bob = _mode(float(container.radius_at(depth)), depth)
+            zh.append(min(max(bob + length, 0.0), 3.0 * H))
+        tab = (dv, np.array(zh))
+        container._liquid_hinge_table = tab
+    return tab
+
+
 class Liquid:
     """The water of one pour: source container, stream, receiver, spill.
 
@@ -438,15 +458,7 @@ class Liquid:
         self._head, self._area, cx, cz = container.lookup(self._v, self._theta_s)
         self._com = (cx, 0.0, cz)
         # hinge height of the upright-equivalent pendulum vs volume (uniform volume grid)
-        n = 201
-        self._zh_dv = container.total_volume / (n - 1)
-        zh = []
-        for j in range(n):
-            vol = max(j * self._zh_dv, 1e-3 * container.total_volume)
-            depth = container.upright_fill_height(vol)
-            _, _, length, bob = _mode(float(container.radius_at(depth)), depth)
-            zh.append(min(max(bob + length, 0.0), 3.0 * self._H))
-        self._zh = np.array(zh)
+        self._zh_dv, self._zh = _hinge_table(container)
         self._damped = math.sqrt(1.0 - self._zeta**2)
         self._n_cache, self._dt_cache = 0, -1.0
         self._load_key: tuple[int, float] = (-1, -1.0)
@@ -599,6 +611,17 @@ class Liquid:
             dx, dy, _ = pour_dir_w.tolist()
         else:
             dx, dy = float(pour_dir_w[0]), float(pour_dir_w[1])
+        n, bufs, received0 = self._begin(dt, receiver)
+        V, D, ret, weir, ext, CT = self._tables
+        load, impact, landed = bufs
+        self._kernel(self._S, self._K, self._zh, self._P, V, D, ret, weir, ext, CT, float(dt), float(theta),
+                     float(theta_rate), lx, ly, lz, dx, dy, load, impact, landed, self._scratch, self._O)
+        return self._finish(dt, n, bufs, received0)
+
+    def _begin(self, dt: float, receiver: ReceiverGeometry) -> tuple[int, tuple, float]:
+        """What a step needs before the compiled step runs: the receiver's constants, a free
+        parcel row, the load sample count and buffers (``(n, (load, impact, landed), received
+        volume before the step)``)."""
         if receiver is not self._K_receiver:
             self._set_receiver(receiver)
         S, P = self._S, self._P
@@ -608,27 +631,43 @@ class Liquid:
         bufs = self._bufs.get(n)
         if bufs is None:
             bufs = self._bufs[n] = (np.zeros(n), np.zeros(n), np.zeros(n))
-        load, impact, landed = bufs
-        out = self._O
-        received0 = S[kernels.L_RECEIVED]
-        V, D, ret, weir, ext, CT = self._tables
-        self._kernel(S, self._K, self._zh, P, V, D, ret, weir, ext, CT, float(dt), float(theta), float(theta_rate),
-                     lx, ly, lz, dx, dy, load, impact, landed, self._scratch, out)
+        return n, bufs, S[kernels.L_RECEIVED]
+
+    def _finish_load(self, dt: float, n: int, bufs: tuple, received0: float) -> tuple[np.ndarray, np.ndarray, float,
+                                                                                     bool]:
+        """What the world's sensing reads of the compiled step just run: :meth:`_finish`'s
+        ``(receiver_load_n, landing_xy_w, load_dt_s, first_outflow)`` (the same arrays), without
+        building the whole :class:`LiquidStep`."""
+        first, was_landed, land_x, land_y = self._O[kernels.O_FIRST:kernels.O_LANDY + 1].tolist()
+        if was_landed:
+            return bufs[0].copy(), np.array((land_x, land_y)), dt / n, first != 0.0
+        if self._load_key != (n, received0):
+            self._nothing_landed(n, received0)
+        return self._load_arr, _NAN_XY, dt / n, first != 0.0
+
+    def _nothing_landed(self, n: int, received0: float) -> None:
+        """One shared read-only load array per (samples, received volume), for ticks where
+        nothing lands."""
+        arr = np.full(n, _RHO * _G * received0)
+        arr.flags.writeable = False
+        self._load_arr, self._load_key = arr, (n, received0)
+        zeros = np.zeros(n)
+        zeros.flags.writeable = False
+        self._zeros = zeros
+
+    def _finish(self, dt: float, n: int, bufs: tuple, received0: float) -> LiquidStep:
+        """The :class:`LiquidStep` of the compiled step just run (its outputs in ``self._O``)."""
+        S = self._S
+        load, impact, _ = bufs
         (dv, v_exit, head, theta_s1, v1, mass, cx, cy, cz, fx, fy, fz, first, was_landed, land_x, land_y, d_rec,
-         d_spill) = out.tolist()
+         d_spill) = self._O.tolist()
         if was_landed:
             receiver_load = load.copy()
             impact_arr = impact.copy()
             landing_xy = np.array((land_x, land_y))
         else:
             if self._load_key != (n, received0):
-                # nothing lands: one shared read-only array per (samples, received volume)
-                arr = np.full(n, _RHO * _G * received0)
-                arr.flags.writeable = False
-                self._load_arr, self._load_key = arr, (n, received0)
-                zeros = np.zeros(n)
-                zeros.flags.writeable = False
-                self._zeros = zeros
+                self._nothing_landed(n, received0)
             receiver_load = self._load_arr
             impact_arr = self._zeros
             landing_xy = _NAN_XY

@@ -22,6 +22,7 @@ depend on how the caller splits time into blocks (the drift is evaluated once pe
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -125,6 +126,87 @@ def _white(rng: np.random.Generator, scale: np.ndarray, rows: int) -> Callable[[
     return draw
 
 
+_FILTER_OK: dict[tuple, bool] = {}
+
+
+def _block_filter(b: np.ndarray, a: np.ndarray) -> Callable[[np.ndarray, np.ndarray, np.ndarray], None] | None:
+    """``f(x, z, y)``: ``scipy.signal.lfilter(b, a, x, axis=0, zi=z)`` of a block ``x`` (n, c) into
+    ``y`` with the delays ``z`` advanced in place, compiled (:func:`pourfeel.sim.kernels.lfilter`,
+    ~10x faster than scipy's on these blocks); None where it would not give scipy's numbers bit
+    for bit (checked once per process and filter on a random block), or ``a[0] != 1``."""
+    L = max(len(a), len(b))
+    bb, aa = np.zeros(L), np.zeros(L)
+    bb[:len(b)], aa[:len(a)] = b, a
+    if L < 2 or aa[0] != 1.0:
+        return None
+    key = (tuple(bb.tolist()), tuple(aa.tolist()))
+    kern = kernels.kernel("lfilter")
+    if key not in _FILTER_OK:
+        rng = np.random.default_rng(0x1F)
+        x = rng.standard_normal((512, 3))
+        z0 = rng.standard_normal((L - 1, 3))
+        want, zf = scipy.signal.lfilter(b, a, x, axis=0, zi=z0)
+        z, y = z0.copy(), np.empty_like(x)
+        kern(bb, aa, x, z, y)
+        _FILTER_OK[key] = bool(np.array_equal(y, want) and np.array_equal(z, zf))
+    if not _FILTER_OK[key]:
+        return None
+
+    def f(x: np.ndarray, z: np.ndarray, y: np.ndarray) -> None:
+        kern(bb, aa, x, z, y)
+
+    return f
+
+
+_FUSED_NOISE_OK: list[bool] = []
+
+
+def _white_colored(white_rng: np.random.Generator, scale: np.ndarray, colored_rng: np.random.Generator,
+                   std: np.ndarray, taus: tuple[float, ...], rows: int) -> Callable[[int], np.ndarray] | None:
+    """Block drawer for ``_white(white_rng, scale, rows)(k0) + _colored(colored_rng, std, taus,
+    rows)(k0)`` in one compiled pass (:func:`pourfeel.sim.kernels.noise_block`: the same numbers
+    from the same draws, without numpy's temporaries); None where it would not give the numpy and
+    scipy drawers' numbers bit for bit here (checked once per process on small blocks) or for
+    noise of more than one axis. Draws the coloured noise's start now, as ``_colored`` does."""
+    scale = np.asarray(scale, dtype=float)
+    if scale.ndim != 1:
+        return None
+    if not _FUSED_NOISE_OK:
+        ok = True
+        try:
+            sc, sd, tt = np.array([0.08, 0.03]), np.array([0.01, 0.004]), (0.01, 0.1, 1.0)
+            ref_w, ref_c = _white(np.random.default_rng(1), sc, 64), _colored(np.random.default_rng(2), sd, tt, 64)
+            got = _white_colored_draw(np.random.default_rng(1), sc, np.random.default_rng(2), sd, tt, 64)
+            ok = all(np.array_equal(got(k), ref_w(k) + ref_c(k)) for k in (0, 64, 128))
+        except Exception:  # noqa: BLE001 - any failure: the numpy and scipy drawers
+            ok = False
+        _FUSED_NOISE_OK.append(bool(ok))
+    if not _FUSED_NOISE_OK[0]:
+        return None
+    return _white_colored_draw(white_rng, scale, colored_rng, std, taus, rows)
+
+
+def _white_colored_draw(white_rng: np.random.Generator, scale: np.ndarray, colored_rng: np.random.Generator,
+                        std: np.ndarray, taus: tuple[float, ...], rows: int) -> Callable[[int], np.ndarray]:
+    scale = np.ascontiguousarray(scale, dtype=float)
+    a = np.exp(-SAMPLE_S / np.asarray(taus, dtype=float))
+    sig = np.asarray(std, dtype=float) / math.sqrt(len(taus))
+    state = np.ascontiguousarray(colored_rng.standard_normal((len(taus), *sig.shape)) * sig)
+    drive = np.ascontiguousarray(sig * np.sqrt(1.0 - a * a)[:, None])
+    z = np.zeros(state.shape)
+    kern = kernels.kernel("noise_block")
+    shape = (rows, *sig.shape)
+
+    def draw(_k0: int) -> np.ndarray:
+        wn = white_rng.standard_normal(shape)
+        cn = colored_rng.standard_normal((len(taus), *shape))  # the components' draws, in order
+        out = np.empty(shape)
+        kern(wn, scale, cn, drive, a, state, z, out)
+        return out
+
+    return draw
+
+
 def _colored(rng: np.random.Generator, std: np.ndarray, taus: tuple[float, ...],
              rows: int) -> Callable[[int], np.ndarray]:
     """Block drawer for the sum of ``len(taus)`` AR(1) processes per element, each of variance
@@ -136,11 +218,17 @@ def _colored(rng: np.random.Generator, std: np.ndarray, taus: tuple[float, ...],
     state = rng.standard_normal((len(taus), *sig.shape)) * sig
     drive = sig * np.sqrt(1.0 - a * a)[:, None]
 
+    filters = [_block_filter(np.array([1.0, 0.0]), np.array([1.0, -a[c]])) for c in range(len(taus))]
+
     def draw(_k0: int) -> np.ndarray:
         out = np.zeros((rows, *sig.shape))
         for c in range(len(taus)):
             w = rng.standard_normal((rows, *sig.shape)) * drive[c]
-            y, _ = scipy.signal.lfilter([1.0], [1.0, -a[c]], w, axis=0, zi=(a[c] * state[c])[None])
+            if filters[c] is not None and w.ndim == 2:
+                y = np.empty_like(w)
+                filters[c](w, np.ascontiguousarray((a[c] * state[c])[None]), y)
+            else:
+                y, _ = scipy.signal.lfilter([1.0], [1.0, -a[c]], w, axis=0, zi=(a[c] * state[c])[None])
             state[c] = y[-1]
             out += y
         return out
@@ -449,13 +537,21 @@ class JointTorqueSensors:
 
         noise = _per_joint(p.noise_std_nm)
         rows = int(_NOISE_BLOCK_S * 1000)
-        white = _white(noise_rng, noise, rows) if np.any(noise > 0.0) else None
         self._colored_std = _per_joint(p.colored_noise_std_nm)
+        both = np.any(noise > 0.0) and np.any(self._colored_std > 0.0)
+        white = _white(noise_rng, noise, rows) if np.any(noise > 0.0) and not both else None
         colored = (_colored(extra_rng, self._colored_std, p.colored_noise_time_s, rows)
-                   if np.any(self._colored_std > 0.0) else None)
-        if white is not None and colored is not None:
-            def draw(k0: int) -> np.ndarray:
-                return white(k0) + colored(k0)
+                   if np.any(self._colored_std > 0.0) and not both else None)
+        if both:
+            fused = _white_colored(noise_rng, noise, extra_rng, self._colored_std, p.colored_noise_time_s, rows)
+            if fused is not None:
+                draw = fused
+            else:  # the numpy and scipy drawers (made here: the coloured one draws its start now)
+                white = _white(noise_rng, noise, rows)
+                colored = _colored(extra_rng, self._colored_std, p.colored_noise_time_s, rows)
+
+                def draw(k0: int) -> np.ndarray:
+                    return white(k0) + colored(k0)
         else:
             draw = white or colored
         self._noise = RowStream(draw) if draw is not None else None
@@ -772,6 +868,20 @@ class _PlateBlock:
         self.m = int(idx.shape[0])
 
 
+@functools.lru_cache(maxsize=64)
+def _plate_block(lowpass: LowPass, n: int, first: int, decim: int) -> _PlateBlock:
+    """The block of ``n`` inputs with outputs from row ``first`` every ``decim``, made once per
+    filter and shape (its arrays are only read)."""
+    return _PlateBlock(lowpass, n, np.arange(first, n, decim))
+
+
+@functools.lru_cache(maxsize=16)
+def _butterworth(order: int, cutoff_hz: float) -> LowPass:
+    """:meth:`LowPass.butterworth` at the plate's input rate, designed once per (order, cutoff)
+    (its arrays are only read)."""
+    return LowPass.butterworth(order, cutoff_hz)
+
+
 class ForceTorquePlate:
     """F/T plate under the receiving container (ATI Axia80-M8).
 
@@ -795,7 +905,7 @@ class ForceTorquePlate:
         self.params = params
         p = params
         noise_rng, trial_rng = rng.spawn(2)
-        self.filter = LowPass.butterworth(p.filter_order, p.cutoff_hz)
+        self.filter = _butterworth(p.filter_order, p.cutoff_hz)
         self._s = self.filter.A.shape[0]
         self._decim = round(FT_INPUT_RATE_HZ / p.output_rate_hz)
         rate_std = np.array([p.drift_rate_std_nps] * 3 + [p.drift_rate_std_nmps] * 3)
@@ -808,6 +918,7 @@ class ForceTorquePlate:
         zi = np.zeros((max(len(self.filter.a), len(self.filter.b)) - 1, 6))
         out_dt = self._decim / FT_INPUT_RATE_HZ
         has_noise = bool(np.any(out_std > 0.0))
+        fast = _block_filter(self.filter.b, self.filter.a)
 
         def draw(k0: int) -> np.ndarray:
             # Output row k is the filter output after input sample (k + 1) * decim - 1; the
@@ -816,7 +927,11 @@ class ForceTorquePlate:
             rows = np.multiply.outer((k0 + 1 + np.arange(n_out)) * out_dt, self.drift_rate)
             if has_noise:
                 w = noise_rng.standard_normal((n_in, 6)) * in_std
-                y, zi = scipy.signal.lfilter(self.filter.b, self.filter.a, w, axis=0, zi=zi)
+                if fast is not None:
+                    y = np.empty_like(w)
+                    fast(w, zi, y)  # zi advanced in place
+                else:
+                    y, zi = scipy.signal.lfilter(self.filter.b, self.filter.a, w, axis=0, zi=zi)
                 rows += y[self._decim - 1::self._decim]
             return rows
 
@@ -836,7 +951,7 @@ class ForceTorquePlate:
         blk = self._blocks.get(key)
         if blk is None:
             first = (self._decim - 1 - key[1]) % self._decim
-            blk = _PlateBlock(self.filter, n, np.arange(first, n, self._decim))
+            blk = _plate_block(self.filter, n, first, self._decim)
             self._blocks[key] = blk
         return blk
 

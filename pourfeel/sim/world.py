@@ -41,6 +41,8 @@ from pourfeel.sim import kernels
 from pourfeel.sim.arm import ArmPerturbation, PerturbationParams
 from pourfeel.sim.arms import ARM_NAMES, ArmChoiceParams, arm_spec, check_arm_name, joint_names_in
 from pourfeel.sim.bending import JointBending
+from pourfeel.sim import biotac as _biotac
+from pourfeel.sim import sensors as _sensors
 from pourfeel.sim.biotac import BioTacPair, BioTacParams, ContactParams, FingertipGrasp
 from pourfeel.sim.container import Container, ContainerParams
 from pourfeel.sim.ik import waypoints
@@ -264,6 +266,88 @@ class TickInfo:
     first_outflow: bool = False
 
 
+def _x_state(i: int, doc: str) -> property:
+    """A float of the tick's state vector ``SimCell._X`` (what the fused tick reads and writes)."""
+
+    def get(self: SimCell) -> float:
+        return float(self._X[i])
+
+    def set_(self: SimCell, value: float) -> None:
+        self._X[i] = value
+
+    return property(get, set_, doc=doc)
+
+
+_JITTER_BLOCK = 1024
+"""Command delays drawn at once."""
+
+_FUSED_OK: list[bool] = []
+_SENSE_OK: list[bool] = []
+
+
+def _fused_sense_ok() -> bool:
+    """Whether the compiled sensing's encoder steps (``rint(x / step) * step``) are numpy's here,
+    bit for bit (checked once per process, ties included)."""
+    if not _SENSE_OK:
+        try:
+            rng = np.random.default_rng(0x5EED)
+            step = 9.6e-5
+            x = np.concatenate([(np.arange(-40, 40) + 0.5) * step, rng.uniform(-4.0, 4.0, 4096)])
+            got = np.empty(x.shape[0])
+            kernels.kernel("rint_many")(x, step, got)
+            ok = np.array_equal(got, np.rint(x / step) * step)
+        except Exception:  # noqa: BLE001 - any failure: the Python path
+            ok = False
+        _SENSE_OK.append(bool(ok))
+    return _SENSE_OK[0]
+
+
+def _fused_tick_ok() -> bool:
+    """Whether the compiled tick's arithmetic that is not plain IEEE arithmetic reproduces the
+    Python path's here, bit for bit: CPython's ``math.hypot`` (its own algorithm), the C
+    library's ``acos``, and numpy's 3 x 3 matrix-vector product (OpenBLAS). Checked once per
+    process on random inputs."""
+    if not _FUSED_OK:
+        ok = True
+        try:
+            rng = np.random.default_rng(0x5EED)
+            n = 4096
+            x = rng.uniform(-1.0, 1.0, n) * 10.0 ** rng.uniform(-8.0, 0.0, n)
+            y = rng.uniform(-1.0, 1.0, n) * 10.0 ** rng.uniform(-8.0, 0.0, n)
+            x[:4], y[:4] = (0.0, 1.0, 0.0, 1e-310), (0.0, 0.0, -1.0, 3e-312)
+            got = np.empty(n)
+            kernels.kernel("py_hypot_many")(x, y, got)
+            ok = got.tolist() == [math.hypot(a, b) for a, b in zip(x.tolist(), y.tolist(), strict=True)]
+            c = np.concatenate([[-1.0, 1.0, 0.0], rng.uniform(-1.0, 1.0, n)])
+            got = np.empty(c.shape[0])
+            kernels.kernel("acos_many")(c, got)
+            ok = ok and got.tolist() == [math.acos(a) for a in c.tolist()]
+            R = rng.standard_normal((n, 9))
+            f = rng.standard_normal((n, 3)) * 10.0 ** rng.uniform(-4.0, 1.0, (n, 1))
+            got = np.empty((n, 3))
+            kernels.kernel("matvec3_many")(R, f, got)
+            ok = ok and all(np.array_equal(got[k], R[k].reshape(3, 3) @ f[k]) for k in range(n))
+        except Exception:  # noqa: BLE001 - any failure: the Python path
+            ok = False
+        _FUSED_OK.append(bool(ok))
+    return _FUSED_OK[0]
+
+
+def _address_table(arrays: list[np.ndarray], tail: tuple[int, ...]) -> np.ndarray:
+    """Address and shape (4 int64 each: address, then up to three extents) of each array, then
+    ``tail``: how the fused kernels read the arrays that never change (one argument to convert
+    per call instead of one per array). Each array must be C-contiguous float64 or int64 and
+    stay alive and in place while the table is used."""
+    PT = np.zeros(4 * len(arrays) + len(tail), dtype=np.int64)
+    for k, a in enumerate(arrays):
+        if not (a.flags.c_contiguous and a.dtype in (np.float64, np.int64) and 1 <= a.ndim <= 3):
+            raise ValueError(f"array {k} of the address table: {a.dtype} {a.shape} C={a.flags.c_contiguous}")
+        PT[4 * k] = a.ctypes.data
+        PT[4 * k + 1:4 * k + 1 + a.ndim] = a.shape
+    PT[4 * len(arrays):] = tail
+    return PT
+
+
 class SimCell:
     """One trial in the simulated cell.
 
@@ -282,6 +366,14 @@ class SimCell:
         tactile: simulate the BioTacs (off: snapshots carry no tactile samples, and a pour that
             does not read them runs faster). The other sensors' draws do not depend on it.
     """
+
+    _omega_cmd = _x_state(kernels.X_CMD, "the wrist velocity command [rad/s]")
+    _omega_lagged = _x_state(kernels.X_LAGGED, "the command after the servo lag [rad/s]")
+    _omega = _x_state(kernels.X_OMEGA, "the wrist velocity after the speed and acceleration limits [rad/s]")
+    _omega_prev_tick = _x_state(kernels.X_PREV, "the previous tick's limited velocity [rad/s]")
+    _q7_target = _x_state(kernels.X_Q7, "the wrist's position target [rad]")
+    _jit_w_start = _x_state(kernels.X_JW, "where the previous tick's velocity ramp started [rad/s]")
+    _jit_delay = _x_state(kernels.X_JD, "the previous tick's command delay [s]")
 
     def __init__(self, config: WorldConfig | None = None, source_ml: float = 220.0,
                  location: str | tuple[float, float] = "trained", grasp: str | GraspParams = "trained",
@@ -337,9 +429,7 @@ class SimCell:
         # themselves never move
         self._mj_step = kernels.mj_step_address()
         self._substep_kernel = kernels.kernel("substeps") if self._mj_step is not None else None
-        self._m_addr, self._d_addr = int(m._address), int(d._address)
-        self._v = _Views(d.ctrl, d.sensordata, d.qpos, d.qvel, d.site_xmat, d.site_xpos, d.xipos, d.xfrc_applied,
-                         m.body_mass, m.body_ipos, m.body_inertia)
+        self._bind_views()
 
         # model handles
         self._liquid_body = m.body("liquid").id
@@ -377,6 +467,8 @@ class SimCell:
         self.fingertips = FingertipGrasp(cell.cup.outer_radius, offset_along_m=dx + (g.offset),
                                          params=cfg.contact)
 
+        # the tick's state (wrist command, servo, ramp) lives in one vector the fused tick updates
+        self._X = np.zeros(kernels.X_SIZE)
         # poses
         self.waypoints = waypoints(cell, self.location_xy, self.grasp_nominal, self._arm_key)
         self.q_upright = self.waypoints["pour"].copy()
@@ -424,9 +516,52 @@ class SimCell:
         self._w_sub = np.zeros(self.nsub)
         self._profile_kernel = (kernels.kernel("substeps_profile")
                                 if self._jitter > 0 and self._mj_step is not None else None)
+        # the delays are drawn a block at a time (the same numbers, in the same order, as one draw a tick)
+        self._jit_buf: list[float] = []
+        self._jit_i = 0
+        self._tick_kernel = (kernels.kernel("world_tick_packed") if self._mj_step is not None and _fused_tick_ok()
+                             else None)
+        self._tick_PT: np.ndarray | None = None
+        self._tick_parcels = self._tick_bufs = None
+        self._tick_args: tuple = ()
+        lag = self._lag
+        self._C = np.array([1.0 if lag <= 0 else 1.0 - math.exp(-self.dt / lag), self._tilt_sign,
+                            *self._wrist_limits, self.dt, self._kv_over_kp, self._inner_radius], dtype=float)
+        self._I = np.array([WRIST_JOINT, self._cup_site, self._lip_site, self._v7, self._liquid_body, self._cup_body,
+                            1 if self._jitter > 0 else 0], dtype=np.int64)
         self._last_snapshot: SensorSnapshot | None = None
         self.onset_tilt_true = math.nan
         self._lip_nominal = _NominalLip(self.nominal)
+        # the measured state's noise, drawn a block of ticks at a time (the same numbers, in the
+        # same order, as one draw of N_JOINTS a tick)
+        self._zq = self._zdq = _NO_Z
+        self._z_i = _STATE_BLOCK
+        self._sense_setup()
+
+    def _bind_views(self) -> None:
+        """The structs' addresses and the views of their arrays that a tick uses."""
+        m, d = self.model, self.data
+        self._m_addr, self._d_addr = int(m._address), int(d._address)
+        self._v = _Views(d.ctrl, d.sensordata, d.qpos, d.qvel, d.site_xmat, d.site_xpos, d.xipos, d.xfrc_applied,
+                         m.body_mass, m.body_ipos, m.body_inertia)
+
+    def __deepcopy__(self, memo: dict) -> SimCell:
+        """A copy that runs on its own model, data and sensor state: the addresses and views the
+        compiled tick and sensing read are made again for the copy's arrays."""
+        new = type(self).__new__(type(self))
+        memo[id(self)] = new
+        for fn in list(kernels._ready.values()):  # the compiled kernels are shared, not copied
+            memo.setdefault(id(fn), fn)
+        skip = {"_v", "_sense_arrays", "_PT", "_tick_arrays", "_tick_PT", "_tick_args", "_tick_parcels",
+                "_tick_bufs", "_bending"}
+        new.__dict__.update({k: copy.deepcopy(v, memo) for k, v in self.__dict__.items() if k not in skip})
+        new._bind_views()
+        new._bending = (JointBending(new.model, new.data, new.arm.joint_names) if self._bending is not None
+                        else None)
+        new._tick_PT = new._tick_parcels = new._tick_bufs = None
+        new._tick_args = ()
+        new._sense_setup()
+        return new
 
     # -- set-up ---------------------------------------------------------------------------------
 
@@ -481,6 +616,10 @@ class SimCell:
         self._omega_cmd = float(omega)
 
     def _physics_tick(self) -> None:
+        jit = self._jitter > 0
+        if self._tick_kernel is not None and (self._profile_kernel if jit else self._substep_kernel) is not None:
+            self._fused_tick(jit)
+            return
         dt = self.dt
         # servo lag: the command reaches the joint through a first-order lag ...
         lag = self._lag
@@ -503,8 +642,8 @@ class SimCell:
         self._omega_prev_tick = w
         sub = self._tau_sub
         sub[0] = sub[-1]
-        if self._jitter > 0:
-            delay = float(self._r_jit.uniform(0.0, self._jitter))
+        if jit:
+            delay = self._next_delay()
             jittered_ramp(self._w_sub, self._jit_w_start, w0, w, self._jit_delay, delay, dt)
             self._jit_w_start, self._jit_delay = w0, delay
             q7 = self._step_physics(w0, (w - w0) / n, dt / n, self._q7_target, self._w_sub)
@@ -528,11 +667,68 @@ class SimCell:
         step = self.liquid.step(dt, theta, self._tilt_sign * dq7, lip, pour_dir, self.receiver)
         self._set_liquid_load(step)
         self._last_liquid = step
+        self._last_load, self._last_lxy, self._last_load_dt = step.receiver_load_n, step.landing_xy_w, step.load_dt_s
         info = self.info
         info.tilt_true = theta
         if step.first_outflow and not info.first_outflow:
             info.first_outflow = True
             self.onset_tilt_true = theta
+
+    def _next_delay(self) -> float:
+        """This tick's command delay [s], from the block drawn ahead."""
+        i = self._jit_i
+        buf = self._jit_buf
+        if i >= len(buf):
+            buf = self._jit_buf = self._r_jit.uniform(0.0, self._jitter, _JITTER_BLOCK).tolist()
+            i = 0
+        self._jit_i = i + 1
+        return buf[i]
+
+    def _fused_tick(self, jit: bool) -> None:
+        """:meth:`_physics_tick` through the compiled :func:`pourfeel.sim.kernels.world_tick`: the
+        servo, the physics steps, the liquid and its load on the cup in one call."""
+        dt = self.dt
+        lq = self.liquid
+        n, bufs, received0 = lq._begin(dt, self.receiver)
+        P = lq._P
+        if P is not self._tick_parcels or bufs is not self._tick_bufs:
+            self._tick_args = self._fused_args(P, bufs)
+            self._tick_parcels, self._tick_bufs = P, bufs
+        X = self._X
+        if jit:
+            i = self._jit_i
+            buf = self._jit_buf
+            if i >= len(buf):
+                buf = self._jit_buf = self._r_jit.uniform(0.0, self._jitter, _JITTER_BLOCK).tolist()
+                i = 0
+            self._jit_i = i + 1
+            X[kernels.X_DELAY] = buf[i]
+        self._tick_kernel(*self._tick_args)
+        self.t += dt
+        self.tick_count += 1
+        # what the sensing reads of the step (the full LiquidStep is not built here)
+        self._last_liquid = None
+        self._last_load, self._last_lxy, self._last_load_dt, first = lq._finish_load(dt, n, bufs, received0)
+        info = self.info
+        theta = float(X[kernels.X_THETA])
+        info.tilt_true = theta
+        if first and not info.first_outflow:
+            info.first_outflow = True
+            self.onset_tilt_true = theta
+
+    def _fused_args(self, P: np.ndarray, bufs: tuple) -> tuple:
+        """The compiled tick's arguments: the table of its fixed arrays (made once and never
+        replaced: the cell keeps them), the parcels and the load buffers."""
+        if self._tick_PT is None:
+            v, m, lq = self._v, self.model, self.liquid
+            V, D, ret, weir, ext, CT = lq._tables
+            arrays = [self._X, self._C, self._I, v.ctrl, v.sensordata, self._tau_adr, self._tau_sub, self._w_sub,
+                      v.qvel, v.site_xmat, v.site_xpos, m.body_mass, m.body_ipos, m.body_inertia, v.xfrc_applied,
+                      lq._S, lq._K, lq._zh, V, D, ret, weir, ext, CT, lq._scratch, lq._O]
+            assert len(arrays) == kernels.T_ARRAYS
+            self._tick_arrays = arrays  # the addresses in the table stay valid while the cell holds them
+            self._tick_PT = _address_table(arrays, (self._mj_step, self._m_addr, self._d_addr))
+        return (self._tick_PT, P, *bufs)
 
     def _step_physics(self, w0: float, dw: float, h: float, q7: float, w_sub: np.ndarray | None = None) -> float:
         """The tick's physics steps from wrist target ``q7``: the velocity ramps by ``dw`` per
@@ -582,7 +778,151 @@ class SimCell:
         R = v.site_xmat[self._cup_site].reshape(3, 3)
         v.xfrc_applied[self._cup_body, :3] = R @ step.source_force_c
 
+    def _sense_setup(self) -> None:
+        """The fused sensing's constants: the addresses and shapes of the arrays it reads (made
+        once here and never replaced: the cell keeps them), its flags and scalars."""
+        self._sense_kernel = None
+        self._n_ms = self._ms.shape[0]
+        self._ms0, self._msl = float(self._ms[0]), float(self._ms[-1])
+        rne = kernels.mj_function_address("mj_rnePostConstraint")
+        if self._mj_step is None or rne is None or not _fused_sense_ok():
+            return
+        m, d, ts, ft, bt = self.model, self.data, self.torque_sensors, self.ft, self.biotac
+        b = self._bending
+        i8 = np.int64
+        none2, none_i = np.zeros((1, 1)), np.zeros(1, dtype=i8)
+        bend_arrays = ((d.cfrc_int, d.subtree_com, d.xanchor, d.xmat, b._jid, b._body, b._root, b._perp, b._out)
+                       if b is not None else (none2, none2, none2, none2, none_i, none_i, none_i,
+                                              np.zeros((1, 1, 1)), ts._no_bend))
+        rp = self.config.robot
+        NS = np.zeros(kernels.NS_SIZE)
+        NS[kernels.NS_QNOISE], NS[kernels.NS_QSTEP] = rp.joint_angle_noise_std_rad, rp.joint_angle_resolution_rad
+        NS[kernels.NS_DQNOISE], NS[kernels.NS_DQSTEP] = (rp.joint_velocity_noise_std_radps,
+                                                         rp.joint_velocity_resolution_radps)
+        NS[kernels.NS_MCUP], NS[kernels.NS_DT], NS[kernels.NS_G] = self._cup_mass, self.dt, GRAVITY
+        NS[kernels.NS_LOCX], NS[kernels.NS_LOCY] = self.location_xy
+        arrays = [d.qpos, d.qvel, np.ascontiguousarray(self._qadr, dtype=i8), np.ascontiguousarray(self._vadr, dtype=i8),
+                  *bend_arrays, self._ms, self._interp_w, self._tau_sub, ts._P, ts._kr, ts._E, ts._Z, ft._state,
+                  ft._scratch, ft._last, ft._oxy, d.site_xmat, d.site_xpos, d.xipos, d.xfrc_applied, m.body_mass,
+                  self._held_ids, self._com_hist, self.fingertips.constants, self._loads, bt._gk, _biotac._Q, bt._K,
+                  bt._u, bt._slow, bt._creep_state, NS]
+        assert len(arrays) == kernels.W_ARRAYS
+        try:
+            PT = _address_table(arrays, (0,) * kernels.F_SIZE)
+        except ValueError:  # an array of another layout: the Python path
+            return
+        fl = 4 * kernels.W_ARRAYS
+        PT[fl + kernels.F_BEND] = b is not None
+        PT[fl + kernels.F_TFLAGS] = ts._flags
+        PT[fl + kernels.F_TACTILE] = self.tactile
+        PT[fl + kernels.F_QNOISE], PT[fl + kernels.F_QSTEP] = self._q_noise > 0, self._q_step > 0
+        PT[fl + kernels.F_DQNOISE], PT[fl + kernels.F_DQSTEP] = self._dq_noise > 0, self._dq_step > 0
+        self._sense_arrays = arrays  # the addresses in PT stay valid while the cell holds them
+        self._PT = PT
+        self._rne = rne
+        self._sense_kernel = kernels.kernel("world_sense")
+
     def _sense(self, discard: bool = False) -> SensorSnapshot | None:
+        """The tick's sensor samples (``discard``: advance the sensors, return None). A plate whose
+        ``measure`` is replaced on the instance (a :class:`~pourfeel.sim.sensors.PlateRecorder`)
+        is read through it: the Python path."""
+        if self._sense_kernel is None or self._last_load.shape[0] != self._n_ms or "measure" in self.ft.__dict__:
+            return self._sense_py(discard)
+        return self._sense_fused(discard)
+
+    def _sense_fused(self, discard: bool) -> SensorSnapshot | None:
+        """:meth:`_sense` through the compiled :func:`pourfeel.sim.kernels.world_sense`."""
+        load = self._last_load
+        t = self.t
+        t0 = t - self.dt
+        n = self._n_ms
+        # the torque sensors' drift knot and noise rows (JointTorqueSensors.measure_interpolated)
+        ts = self.torque_sensors
+        tm = 0.5 * ((t0 + self._ms0) + (t0 + self._msl))
+        x = tm * _sensors._INV_KNOT
+        i = int(x)
+        if i != ts._knot or not tm >= 0.0:
+            i, _ = ts._locate(tm)
+            ts._knot = i
+        noise = ts._noise
+        if noise is None:
+            nbuf, npos = ts._no_noise(n), 0
+        else:
+            npos = noise._pos
+            nbuf = noise._buf
+            if npos + n <= nbuf.shape[0]:
+                noise._pos = npos + n
+            else:
+                nbuf, npos = noise.take(n), 0
+        # the plate's block and output rows (ForceTorquePlate.measure)
+        ft = self.ft
+        blk = ft._block(n)
+        ft._k += n
+        rs, m = ft._rows, blk.m
+        rpos = rs._pos
+        rbuf = rs._buf
+        if rpos + m <= rbuf.shape[0]:
+            rs._pos = rpos + m
+        else:
+            rbuf, rpos = rs.take(m), 0
+        # the electrodes' row and drift (BioTacPair.sample_vector)
+        if self.tactile:
+            bt = self.biotac
+            if abs(t - bt._drift_t) > _biotac._DRIFT_UPDATE_S:
+                bt._drift_now = bt.drift_rate * t
+                bt._drift_t = t
+            rows = bt._rows
+            bpos = rows._pos
+            bbuf = rows._buf
+            if bpos < bbuf.shape[0]:
+                rows._pos = bpos + 1
+            else:
+                bbuf, bpos = rows.take(1), 0
+            drift = bt._drift_now
+            btv = np.empty((1, N_FINGERS, N_ELECTRODES), dtype=np.int16)
+            bt_t = np.array([t])
+        else:
+            bbuf, bpos, drift, btv, bt_t = _NO_BT_ROWS, 0, _NO_DRIFT, _NO_BIOTAC_OUT, _NO_T
+        measure = self._measured_state and not discard
+        zpos = 0
+        if measure:
+            zpos = self._z_i
+            if zpos >= _STATE_BLOCK:
+                self._draw_state_noise()
+                zpos = 0
+            self._z_i = zpos + 1
+        tau_t = np.empty(n)
+        tau = np.empty((n, N_JOINTS))
+        ftv = np.empty((m, 6))
+        ft_t = np.empty(m)
+        q = np.empty(N_JOINTS)
+        dq = np.empty(N_JOINTS)
+        self._sense_kernel(self._rne, self._m_addr, self._d_addr, self._PT, t0, t, i, x - i, ts._knots, nbuf, npos,
+                           blk.G, blk.idx, load, self._last_lxy, rbuf, rpos, bbuf, bpos, drift, self._zq, self._zdq,
+                           zpos, measure, tau_t, tau, ftv, ft_t, btv, q, dq)
+        if m:
+            ft._has_output = True
+        if discard:
+            return None
+        if not self.tactile:
+            btv = _NO_BIOTAC
+        tilt = self._tilt_sign * (float(q[WRIST_JOINT]) - self._q7_upright)
+        snap = SensorSnapshot(t=t, q=q, dq=dq, tau=tau, tau_t=tau_t, ft=ftv, ft_t=ft_t,
+                              biotac=btv, biotac_t=bt_t, tilt=tilt)
+        self._last_snapshot = snap
+        return snap
+
+    def _draw_state_noise(self) -> None:
+        """The next block of the measured state's noise (rows: ticks; angles and velocities from
+        their own streams, each drawn only where its noise is on)."""
+        if self._q_noise > 0:
+            self._zq = self._r_q.standard_normal((_STATE_BLOCK, N_JOINTS))
+        if self._dq_noise > 0:
+            self._zdq = self._r_dq.standard_normal((_STATE_BLOCK, N_JOINTS))
+        self._z_i = 0
+
+    def _sense_py(self, discard: bool = False) -> SensorSnapshot | None:
+        """The sensing in Python and the sensors' own methods (where the fused kernel is not used)."""
         v = self._v
         t0 = self.t - self.dt
         # 1 kHz true torques, linearly interpolated between the physics steps' values (2 ms
@@ -592,11 +932,10 @@ class SimCell:
         dq = v.qvel[self._vadr]
         bend = self._bending() if self._bending is not None else None
         tau = self.torque_sensors.measure_interpolated(tau_t, self._interp_w, self._tau_sub, q, dq, bend)
-        step = self._last_liquid
-        load = step.receiver_load_n
+        load = self._last_load
         n = load.shape[0]
-        ft_in_t = tau_t if n == self._ms.shape[0] else t0 + np.arange(1, n + 1) * step.load_dt_s
-        lxy = step.landing_xy_w
+        ft_in_t = tau_t if n == self._ms.shape[0] else t0 + np.arange(1, n + 1) * self._last_load_dt
+        lxy = self._last_lxy
         if math.isnan(lxy[0]):
             off = (0.0, 0.0)
         else:
@@ -621,12 +960,17 @@ class SimCell:
         """The joint angles [rad] and velocities [rad/s] the robot reports for the true ``q``,
         ``dq``: white noise, then the encoder's (and the velocity estimate's) step."""
         # (q and dq are the tick's own copies of the physics' arrays: fancy-indexed)
+        i = self._z_i
+        if i >= _STATE_BLOCK:
+            self._draw_state_noise()
+            i = 0
+        self._z_i = i + 1
         if self._q_noise > 0:
-            q = q + self._r_q.standard_normal(N_JOINTS) * self._q_noise
+            q = q + self._zq[i] * self._q_noise
         if self._q_step > 0:
             q = np.rint(q / self._q_step) * self._q_step
         if self._dq_noise > 0:
-            dq = dq + self._r_dq.standard_normal(N_JOINTS) * self._dq_noise
+            dq = dq + self._zdq[i] * self._dq_noise
         if self._dq_step > 0:
             dq = np.rint(dq / self._dq_step) * self._dq_step
         return q, dq
@@ -673,7 +1017,8 @@ class SimCell:
 
     def poured_n_true(self, initial_ml: float) -> float:
         """True weight that has left the source [N]."""
-        return (ml_to_m3(initial_ml) - self.liquid.source_volume) * WATER_DENSITY * GRAVITY
+        # (the liquid's source volume read from its state vector directly: Liquid.source_volume)
+        return (ml_to_m3(initial_ml) - float(self.liquid._S[kernels.L_V])) * WATER_DENSITY * GRAVITY
 
     def lip_height_above_receiver(self, q: np.ndarray, received_n: float) -> float:
         """Nominal lip height above the receiver's liquid surface [m]: lip from the nominal
@@ -769,6 +1114,12 @@ class _Views(NamedTuple):
 
 _NO_BIOTAC = np.zeros((0, N_FINGERS, N_ELECTRODES))
 _NO_T = np.zeros(0)
+_NO_BT_ROWS = np.zeros((1, N_FINGERS, N_ELECTRODES))
+_NO_DRIFT = np.zeros((N_FINGERS, N_ELECTRODES))
+_NO_BIOTAC_OUT = np.zeros((1, N_FINGERS, N_ELECTRODES), dtype=np.int16)
+_NO_Z = np.zeros((1, N_JOINTS))
+_STATE_BLOCK = 512
+"""Ticks of the measured state's noise drawn at once."""
 
 
 class _NominalLip:
