@@ -347,7 +347,10 @@ def test_interrupted_collect_leaves_no_process_and_resumes_exactly(tmp_path):
     """Ctrl-C, SIGTERM and SIGKILL of a real `pourfeel collect` with 2 workers, one after the
     other on the same folder: no worker or resource tracker outlives it, and the final resume
     holds every trial exactly once, readable, with the campaign's parameters."""
-    n = 5  # each stop lands after one new trial file (2 workers: sometimes two)
+    # each stop lands after one new trial file (2 workers: sometimes two, as trials that start
+    # together can end together), so after three stops at least 4 trials are left for the last
+    # one to interrupt
+    n = 10
     root = tmp_path / "ds"
     repo = Path(fake_trials.__file__).resolve().parents[2]
     cmd = [sys.executable, "-m", "pourfeel.cli", "collect", "--trials", str(n), "--workers", "2", "--out", str(root),
