@@ -207,7 +207,7 @@ def train_models(dataset_dir: str | Path, model_dir: str | Path, epochs: int, se
     todo = [k for k in kinds if k not in models]
     # The compiled step runs on one core (the next epoch's permutation is drawn on a thread that
     # is idle nearly all the time), so trainers side by side finish sooner than one after the
-    # other, though each runs slower beside another (on the 2 cores here, 1.3-1.4x its time alone
+    # other, though each runs slower beside another (on the 2 cores here up to ~1.5x its time alone
     # on a full campaign; the 8-robot study's training per robot went from 108-150 s to 91-129 s).
     jobs = len(todo) + (hybrid is not None)
     parallel = min(workers, jobs) if todo else 0
