@@ -176,12 +176,8 @@ def _window_table(tw: RollingMean, bw: RollingMean) -> np.ndarray:
     :func:`pourfeel.sim.kernels.log_tick_packed` reads them (``kernels.G_*``): arrays a window
     makes once and only writes in place."""
     arrays = (tw._buf2, tw._sum, tw._st, tw._mean, bw._buf2, bw._sum, bw._st, bw._mean, _ROW_COLS)
-    PT = np.zeros(4 * kernels.G_ARRAYS, dtype=np.int64)
-    for k, a in enumerate(arrays):
-        assert a.flags.c_contiguous and a.dtype in (np.float64, np.int64) and 1 <= a.ndim <= 2
-        PT[4 * k] = a.ctypes.data
-        PT[4 * k + 1:4 * k + 1 + a.ndim] = a.shape
-    return PT
+    assert len(arrays) == kernels.G_ARRAYS
+    return kernels.address_table(arrays)
 
 
 def _f64(x: np.ndarray) -> np.ndarray:

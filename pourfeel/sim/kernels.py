@@ -47,7 +47,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numba
@@ -90,6 +90,35 @@ def _call_mj(typingctx: Any, fn: Any, model: Any, data: Any) -> Any:
         return context.get_dummy_value()
 
     return nt.void(fn, model, data), codegen
+
+
+def state_property(vector: str, i: int, doc: str) -> property:
+    """A float property over element ``i`` of the object's state vector attribute ``vector``
+    (the array a compiled kernel reads and writes in place)."""
+
+    def get(self: Any) -> float:
+        return float(getattr(self, vector)[i])
+
+    def set_(self: Any, value: float) -> None:
+        getattr(self, vector)[i] = value
+
+    return property(get, set_, doc=doc)
+
+
+def address_table(arrays: Sequence[np.ndarray], tail: Sequence[int] = ()) -> np.ndarray:
+    """Address and shape (4 int64 each: address, then up to three extents) of each array, then
+    ``tail``: how the fused kernels read arrays that never change (one argument to convert per
+    call instead of one per array; numba converts each array argument on every call). Each array
+    must be C-contiguous float64 or int64 and stay alive and in place while the table is used;
+    ValueError otherwise."""
+    PT = np.zeros(4 * len(arrays) + len(tail), dtype=np.int64)
+    for k, a in enumerate(arrays):
+        if not (a.flags.c_contiguous and a.dtype in (np.float64, np.int64) and 1 <= a.ndim <= 3):
+            raise ValueError(f"array {k} of the address table: {a.dtype} {a.shape} C={a.flags.c_contiguous}")
+        PT[4 * k] = a.ctypes.data
+        PT[4 * k + 1:4 * k + 1 + a.ndim] = a.shape
+    PT[4 * len(arrays):] = tail
+    return PT
 
 
 # ------------------------------------------------------------------------------ MuJoCo sub-steps
@@ -1130,7 +1159,6 @@ def kernel(name: str) -> Any:
     return fn
 
 
-NAMES = tuple(_SIGS)
 """Every kernel of the simulator."""
 
 
@@ -1189,7 +1217,6 @@ def _log_tick(tau: np.ndarray, tbuf: np.ndarray, tsum: np.ndarray, tst: np.ndarr
     row[cols[15]] = cmd
 
 
-NAMES = tuple(_SIGS)
 
 def _log_tick_packed(PT: np.ndarray, tau: np.ndarray, bt: np.ndarray, buf: np.ndarray, n: int, t: float,
                      q: np.ndarray, dq: np.ndarray, bt0: np.ndarray, wrist: int, tilt: float, fz: float, lip: float,
@@ -1279,7 +1306,6 @@ def _ee_kinematics(fk: int, fc: int, fj: int, fchol: int, model: int, data: int,
 
 _SIGS["ee_kinematics"] = (_ee_kinematics, (_i8(_i8, _i8, _i8, _i8, _i8, _i8, _A1, _i8[::1], _A1, _A2, _i8, _i8[::1],
                                                 _A2),))
-NAMES = tuple(_SIGS)
 
 _MJ_FN: dict[str, int | None] = {}
 
@@ -1461,22 +1487,9 @@ def _world_tick(mj_step: int, model: int, data: int, X: np.ndarray, C: np.ndarra
                 w_sub[k] = w0 + (w - w0) * (a if a < 1.0 else 1.0)
         X[X_JW] = w0
         X[X_JD] = delay
-        for k in range(1, n + 1):
-            wk = w_sub[k - 1]
-            q7 += wk * h
-            ctrl[wrist] = q7 + kvkp * wk
-            _call_mj(mj_step, model, data)
-            for j in range(tau_adr.shape[0]):
-                sub[k, j] = sens[tau_adr[j]]
+        q7 = _substeps_profile_jit(mj_step, model, data, ctrl, sens, tau_adr, sub, wrist, w_sub, h, q7, kvkp)
     else:
-        dwk = (w - w0) / n
-        for k in range(1, n + 1):
-            wk = w0 + dwk * k
-            q7 += wk * h
-            ctrl[wrist] = q7 + kvkp * wk
-            _call_mj(mj_step, model, data)
-            for j in range(tau_adr.shape[0]):
-                sub[k, j] = sens[tau_adr[j]]
+        q7 = _substeps_jit(mj_step, model, data, ctrl, sens, tau_adr, sub, wrist, w0, (w - w0) / n, h, q7, kvkp)
     X[X_Q7] = q7
     cs = I[I_CUPSITE]
     zc = site_xmat[cs, 8]
@@ -1513,13 +1526,14 @@ def _world_tick(mj_step: int, model: int, data: int, X: np.ndarray, C: np.ndarra
 
 
 _py_hypot_jit = numba.njit(cache=False, error_model="numpy")(_py_hypot)
+_substeps_jit = numba.njit(cache=False, error_model="numpy")(_substeps)
+_substeps_profile_jit = numba.njit(cache=False, error_model="numpy")(_substeps_profile)
 _liquid_step_jit = numba.njit(cache=False, error_model="numpy")(_liquid_step)
 """Pieces of :func:`world_tick` (compiled into it)."""
 
 _SIGS["py_hypot_many"] = (_py_hypot_many, (nt.void(_A1, _A1, _A1),))
 _SIGS["acos_many"] = (_acos_many, (nt.void(_A1, _A1),))
 _SIGS["matvec3_many"] = (_matvec3_many, (nt.void(_A2, _A2, _A2),))
-NAMES = tuple(_SIGS)
 
 
 
@@ -1700,7 +1714,6 @@ _SIGS["log_tick_packed"] = (_log_tick_packed, tuple(
     for bt_t in (_i2, _f8)))
 _world_tick_jit = numba.njit(cache=False, error_model="numpy")(_world_tick)
 _SIGS["world_tick_packed"] = (_world_tick_packed, (nt.void(_i8[::1], _A2, _A1, _A1, _A1),))
-NAMES = tuple(_SIGS)
 
 
 

@@ -52,6 +52,7 @@ horizontal). The container is assumed to tilt in the vertical plane containing `
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -305,16 +306,8 @@ _NAN_XY = np.array(_NAN2)
 _NAN_XY.flags.writeable = False
 
 
-def _state(i: int, doc: str) -> property:
-    """A float of the liquid's state vector (what the compiled step reads and writes)."""
-
-    def get(self: Liquid) -> float:
-        return float(self._S[i])
-
-    def set_(self: Liquid, value: float) -> None:
-        self._S[i] = value
-
-    return property(get, set_, doc=doc)
+_state = functools.partial(kernels.state_property, "_S")
+"""A float of the liquid's state vector (what the compiled step reads and writes)."""
 
 
 def _optional(flag: int, i: int, k: int) -> property:
@@ -346,24 +339,21 @@ def _maybe(i: int, doc: str) -> property:
     return property(get, set_, doc=doc)
 
 
+@functools.lru_cache(maxsize=8)
 def _hinge_table(container: Container) -> tuple[float, np.ndarray]:
     """The hinge height of the upright-equivalent pendulum vs volume on a uniform grid of 201
     volumes: ``(volume step [m^3], heights [m])``, a property of the container alone (computed
-    once per container and kept on it; the liquids share the array and only read it)."""
-    tab = getattr(container, "_liquid_hinge_table", None)
-    if tab is None:
-        n = 201
-        dv = container.total_volume / (n - 1)
-        H = container.height
-        zh = []
-        for j in range(n):
-            vol = max(j * dv, 1e-3 * container.total_volume)
-            depth = container.upright_fill_height(vol)
-            _, _, length, bob = _mode(float(container.radius_at(depth)), depth)
-            zh.append(min(max(bob + length, 0.0), 3.0 * H))
-        tab = (dv, np.array(zh))
-        container._liquid_hinge_table = tab
-    return tab
+    once per container; the liquids share the array and only read it)."""
+    n = 201
+    dv = container.total_volume / (n - 1)
+    H = container.height
+    zh = []
+    for j in range(n):
+        vol = max(j * dv, 1e-3 * container.total_volume)
+        depth = container.upright_fill_height(vol)
+        _, _, length, bob = _mode(float(container.radius_at(depth)), depth)
+        zh.append(min(max(bob + length, 0.0), 3.0 * H))
+    return dv, np.array(zh)
 
 
 class Liquid:

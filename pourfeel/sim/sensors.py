@@ -158,7 +158,17 @@ def _block_filter(b: np.ndarray, a: np.ndarray) -> Callable[[np.ndarray, np.ndar
     return f
 
 
-_FUSED_NOISE_OK: list[bool] = []
+@functools.cache
+def _fused_noise_ok() -> bool:
+    """Whether :func:`_white_colored_draw` gives the numpy and scipy drawers' numbers bit for
+    bit here (checked once per process on small blocks)."""
+    try:
+        sc, sd, tt = np.array([0.08, 0.03]), np.array([0.01, 0.004]), (0.01, 0.1, 1.0)
+        ref_w, ref_c = _white(np.random.default_rng(1), sc, 64), _colored(np.random.default_rng(2), sd, tt, 64)
+        got = _white_colored_draw(np.random.default_rng(1), sc, np.random.default_rng(2), sd, tt, 64)
+        return all(np.array_equal(got(k), ref_w(k) + ref_c(k)) for k in (0, 64, 128))
+    except Exception:  # noqa: BLE001 - any failure: the numpy and scipy drawers
+        return False
 
 
 def _white_colored(white_rng: np.random.Generator, scale: np.ndarray, colored_rng: np.random.Generator,
@@ -171,17 +181,7 @@ def _white_colored(white_rng: np.random.Generator, scale: np.ndarray, colored_rn
     scale = np.asarray(scale, dtype=float)
     if scale.ndim != 1:
         return None
-    if not _FUSED_NOISE_OK:
-        ok = True
-        try:
-            sc, sd, tt = np.array([0.08, 0.03]), np.array([0.01, 0.004]), (0.01, 0.1, 1.0)
-            ref_w, ref_c = _white(np.random.default_rng(1), sc, 64), _colored(np.random.default_rng(2), sd, tt, 64)
-            got = _white_colored_draw(np.random.default_rng(1), sc, np.random.default_rng(2), sd, tt, 64)
-            ok = all(np.array_equal(got(k), ref_w(k) + ref_c(k)) for k in (0, 64, 128))
-        except Exception:  # noqa: BLE001 - any failure: the numpy and scipy drawers
-            ok = False
-        _FUSED_NOISE_OK.append(bool(ok))
-    if not _FUSED_NOISE_OK[0]:
+    if not _fused_noise_ok():
         return None
     return _white_colored_draw(white_rng, scale, colored_rng, std, taus, rows)
 

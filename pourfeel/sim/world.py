@@ -28,7 +28,7 @@ import copy
 import dataclasses
 import math
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache, lru_cache, partial
 from typing import NamedTuple
 
 import mujoco
@@ -37,12 +37,12 @@ import numpy as np
 from pourfeel.config import Params, apply_overrides, load_toml, param
 from pourfeel.errors import ConfigError
 from pourfeel.robot.base import N_ELECTRODES, N_FINGERS, N_JOINTS, WRIST_JOINT, SensorSnapshot
+from pourfeel.sim import biotac as _biotac
 from pourfeel.sim import kernels
+from pourfeel.sim import sensors as _sensors
 from pourfeel.sim.arm import ArmPerturbation, PerturbationParams
 from pourfeel.sim.arms import ARM_NAMES, ArmChoiceParams, arm_spec, check_arm_name, joint_names_in
 from pourfeel.sim.bending import JointBending
-from pourfeel.sim import biotac as _biotac
-from pourfeel.sim import sensors as _sensors
 from pourfeel.sim.biotac import BioTacPair, BioTacParams, ContactParams, FingertipGrasp
 from pourfeel.sim.container import Container, ContainerParams
 from pourfeel.sim.ik import waypoints
@@ -266,86 +266,56 @@ class TickInfo:
     first_outflow: bool = False
 
 
-def _x_state(i: int, doc: str) -> property:
-    """A float of the tick's state vector ``SimCell._X`` (what the fused tick reads and writes)."""
-
-    def get(self: SimCell) -> float:
-        return float(self._X[i])
-
-    def set_(self: SimCell, value: float) -> None:
-        self._X[i] = value
-
-    return property(get, set_, doc=doc)
+_x_state = partial(kernels.state_property, "_X")
+"""A float of the tick's state vector ``SimCell._X`` (what the fused tick reads and writes)."""
 
 
 _JITTER_BLOCK = 1024
 """Command delays drawn at once."""
 
-_FUSED_OK: list[bool] = []
-_SENSE_OK: list[bool] = []
-
-
+@cache
 def _fused_sense_ok() -> bool:
     """Whether the compiled sensing's encoder steps (``rint(x / step) * step``) are numpy's here,
     bit for bit (checked once per process, ties included)."""
-    if not _SENSE_OK:
-        try:
-            rng = np.random.default_rng(0x5EED)
-            step = 9.6e-5
-            x = np.concatenate([(np.arange(-40, 40) + 0.5) * step, rng.uniform(-4.0, 4.0, 4096)])
-            got = np.empty(x.shape[0])
-            kernels.kernel("rint_many")(x, step, got)
-            ok = np.array_equal(got, np.rint(x / step) * step)
-        except Exception:  # noqa: BLE001 - any failure: the Python path
-            ok = False
-        _SENSE_OK.append(bool(ok))
-    return _SENSE_OK[0]
+    try:
+        rng = np.random.default_rng(0x5EED)
+        step = 9.6e-5
+        x = np.concatenate([(np.arange(-40, 40) + 0.5) * step, rng.uniform(-4.0, 4.0, 4096)])
+        got = np.empty(x.shape[0])
+        kernels.kernel("rint_many")(x, step, got)
+        return bool(np.array_equal(got, np.rint(x / step) * step))
+    except Exception:  # noqa: BLE001 - any failure: the Python path
+        return False
 
 
+@cache
 def _fused_tick_ok() -> bool:
     """Whether the compiled tick's arithmetic that is not plain IEEE arithmetic reproduces the
     Python path's here, bit for bit: CPython's ``math.hypot`` (its own algorithm), the C
     library's ``acos``, and numpy's 3 x 3 matrix-vector product (OpenBLAS). Checked once per
     process on random inputs."""
-    if not _FUSED_OK:
-        ok = True
-        try:
-            rng = np.random.default_rng(0x5EED)
-            n = 4096
-            x = rng.uniform(-1.0, 1.0, n) * 10.0 ** rng.uniform(-8.0, 0.0, n)
-            y = rng.uniform(-1.0, 1.0, n) * 10.0 ** rng.uniform(-8.0, 0.0, n)
-            x[:4], y[:4] = (0.0, 1.0, 0.0, 1e-310), (0.0, 0.0, -1.0, 3e-312)
-            got = np.empty(n)
-            kernels.kernel("py_hypot_many")(x, y, got)
-            ok = got.tolist() == [math.hypot(a, b) for a, b in zip(x.tolist(), y.tolist(), strict=True)]
-            c = np.concatenate([[-1.0, 1.0, 0.0], rng.uniform(-1.0, 1.0, n)])
-            got = np.empty(c.shape[0])
-            kernels.kernel("acos_many")(c, got)
-            ok = ok and got.tolist() == [math.acos(a) for a in c.tolist()]
-            R = rng.standard_normal((n, 9))
-            f = rng.standard_normal((n, 3)) * 10.0 ** rng.uniform(-4.0, 1.0, (n, 1))
-            got = np.empty((n, 3))
-            kernels.kernel("matvec3_many")(R, f, got)
-            ok = ok and all(np.array_equal(got[k], R[k].reshape(3, 3) @ f[k]) for k in range(n))
-        except Exception:  # noqa: BLE001 - any failure: the Python path
-            ok = False
-        _FUSED_OK.append(bool(ok))
-    return _FUSED_OK[0]
-
-
-def _address_table(arrays: list[np.ndarray], tail: tuple[int, ...]) -> np.ndarray:
-    """Address and shape (4 int64 each: address, then up to three extents) of each array, then
-    ``tail``: how the fused kernels read the arrays that never change (one argument to convert
-    per call instead of one per array). Each array must be C-contiguous float64 or int64 and
-    stay alive and in place while the table is used."""
-    PT = np.zeros(4 * len(arrays) + len(tail), dtype=np.int64)
-    for k, a in enumerate(arrays):
-        if not (a.flags.c_contiguous and a.dtype in (np.float64, np.int64) and 1 <= a.ndim <= 3):
-            raise ValueError(f"array {k} of the address table: {a.dtype} {a.shape} C={a.flags.c_contiguous}")
-        PT[4 * k] = a.ctypes.data
-        PT[4 * k + 1:4 * k + 1 + a.ndim] = a.shape
-    PT[4 * len(arrays):] = tail
-    return PT
+    try:
+        rng = np.random.default_rng(0x5EED)
+        n = 4096
+        x = rng.uniform(-1.0, 1.0, n) * 10.0 ** rng.uniform(-8.0, 0.0, n)
+        y = rng.uniform(-1.0, 1.0, n) * 10.0 ** rng.uniform(-8.0, 0.0, n)
+        x[:4], y[:4] = (0.0, 1.0, 0.0, 1e-310), (0.0, 0.0, -1.0, 3e-312)
+        got = np.empty(n)
+        kernels.kernel("py_hypot_many")(x, y, got)
+        if got.tolist() != [math.hypot(a, b) for a, b in zip(x.tolist(), y.tolist(), strict=True)]:
+            return False
+        c = np.concatenate([[-1.0, 1.0, 0.0], rng.uniform(-1.0, 1.0, n)])
+        got = np.empty(c.shape[0])
+        kernels.kernel("acos_many")(c, got)
+        if got.tolist() != [math.acos(a) for a in c.tolist()]:
+            return False
+        R = rng.standard_normal((n, 9))
+        f = rng.standard_normal((n, 3)) * 10.0 ** rng.uniform(-4.0, 1.0, (n, 1))
+        got = np.empty((n, 3))
+        kernels.kernel("matvec3_many")(R, f, got)
+        return all(np.array_equal(got[k], R[k].reshape(3, 3) @ f[k]) for k in range(n))
+    except Exception:  # noqa: BLE001 - any failure: the Python path
+        return False
 
 
 class SimCell:
@@ -696,13 +666,7 @@ class SimCell:
             self._tick_parcels, self._tick_bufs = P, bufs
         X = self._X
         if jit:
-            i = self._jit_i
-            buf = self._jit_buf
-            if i >= len(buf):
-                buf = self._jit_buf = self._r_jit.uniform(0.0, self._jitter, _JITTER_BLOCK).tolist()
-                i = 0
-            self._jit_i = i + 1
-            X[kernels.X_DELAY] = buf[i]
+            X[kernels.X_DELAY] = self._next_delay()
         self._tick_kernel(*self._tick_args)
         self.t += dt
         self.tick_count += 1
@@ -727,7 +691,7 @@ class SimCell:
                       lq._S, lq._K, lq._zh, V, D, ret, weir, ext, CT, lq._scratch, lq._O]
             assert len(arrays) == kernels.T_ARRAYS
             self._tick_arrays = arrays  # the addresses in the table stay valid while the cell holds them
-            self._tick_PT = _address_table(arrays, (self._mj_step, self._m_addr, self._d_addr))
+            self._tick_PT = kernels.address_table(arrays, (self._mj_step, self._m_addr, self._d_addr))
         return (self._tick_PT, P, *bufs)
 
     def _step_physics(self, w0: float, dw: float, h: float, q7: float, w_sub: np.ndarray | None = None) -> float:
@@ -808,7 +772,7 @@ class SimCell:
                   bt._u, bt._slow, bt._creep_state, NS]
         assert len(arrays) == kernels.W_ARRAYS
         try:
-            PT = _address_table(arrays, (0,) * kernels.F_SIZE)
+            PT = kernels.address_table(arrays, (0,) * kernels.F_SIZE)
         except ValueError:  # an array of another layout: the Python path
             return
         fl = 4 * kernels.W_ARRAYS
@@ -884,13 +848,7 @@ class SimCell:
         else:
             bbuf, bpos, drift, btv, bt_t = _NO_BT_ROWS, 0, _NO_DRIFT, _NO_BIOTAC_OUT, _NO_T
         measure = self._measured_state and not discard
-        zpos = 0
-        if measure:
-            zpos = self._z_i
-            if zpos >= _STATE_BLOCK:
-                self._draw_state_noise()
-                zpos = 0
-            self._z_i = zpos + 1
+        zpos = self._state_noise_row() if measure else 0
         tau_t = np.empty(n)
         tau = np.empty((n, N_JOINTS))
         ftv = np.empty((m, 6))
@@ -912,14 +870,19 @@ class SimCell:
         self._last_snapshot = snap
         return snap
 
-    def _draw_state_noise(self) -> None:
-        """The next block of the measured state's noise (rows: ticks; angles and velocities from
-        their own streams, each drawn only where its noise is on)."""
-        if self._q_noise > 0:
-            self._zq = self._r_q.standard_normal((_STATE_BLOCK, N_JOINTS))
-        if self._dq_noise > 0:
-            self._zdq = self._r_dq.standard_normal((_STATE_BLOCK, N_JOINTS))
-        self._z_i = 0
+    def _state_noise_row(self) -> int:
+        """This tick's row of the measured state's noise (``_zq``, ``_zdq``), drawn a block of
+        ticks ahead (rows: ticks; angles and velocities from their own streams, each drawn only
+        where its noise is on)."""
+        i = self._z_i
+        if i >= _STATE_BLOCK:
+            if self._q_noise > 0:
+                self._zq = self._r_q.standard_normal((_STATE_BLOCK, N_JOINTS))
+            if self._dq_noise > 0:
+                self._zdq = self._r_dq.standard_normal((_STATE_BLOCK, N_JOINTS))
+            i = 0
+        self._z_i = i + 1
+        return i
 
     def _sense_py(self, discard: bool = False) -> SensorSnapshot | None:
         """The sensing in Python and the sensors' own methods (where the fused kernel is not used)."""
@@ -960,11 +923,7 @@ class SimCell:
         """The joint angles [rad] and velocities [rad/s] the robot reports for the true ``q``,
         ``dq``: white noise, then the encoder's (and the velocity estimate's) step."""
         # (q and dq are the tick's own copies of the physics' arrays: fancy-indexed)
-        i = self._z_i
-        if i >= _STATE_BLOCK:
-            self._draw_state_noise()
-            i = 0
-        self._z_i = i + 1
+        i = self._state_noise_row()
         if self._q_noise > 0:
             q = q + self._zq[i] * self._q_noise
         if self._q_step > 0:
@@ -1017,8 +976,7 @@ class SimCell:
 
     def poured_n_true(self, initial_ml: float) -> float:
         """True weight that has left the source [N]."""
-        # (the liquid's source volume read from its state vector directly: Liquid.source_volume)
-        return (ml_to_m3(initial_ml) - float(self.liquid._S[kernels.L_V])) * WATER_DENSITY * GRAVITY
+        return (ml_to_m3(initial_ml) - self.liquid.source_volume) * WATER_DENSITY * GRAVITY
 
     def lip_height_above_receiver(self, q: np.ndarray, received_n: float) -> float:
         """Nominal lip height above the receiver's liquid surface [m]: lip from the nominal
