@@ -230,11 +230,14 @@ def run_robot(robot_dir: str | Path, world: Any, cell: Cell, sizes: ReproduceSiz
     from pourfeel.data.campaign import CampaignParams
     from pourfeel.data.collect import collect
     from pourfeel.data.dataset import Dataset
-    from pourfeel.evaluation.protocols import load_protocol
-    from pourfeel.evaluation.reproduce import arm_kinds, offline_evaluation, train_models
-    from pourfeel.evaluation.runner import DEFAULT_SOURCES, evaluate, evaluation_pool, subset
+    from pourfeel.evaluation.reproduce import (
+        arm_kinds,
+        offline_evaluation,
+        sized_protocol,
+        train_models,
+    )
+    from pourfeel.evaluation.runner import DEFAULT_SOURCES, evaluate, evaluation_pool
     from pourfeel.sim.population import robot_values
-    from pourfeel.sim.scene import GRASP_NAMES, LOCATION_NAMES
 
     root = Path(robot_dir)
     seed = int(world.robot_seed)
@@ -266,9 +269,7 @@ def run_robot(robot_dir: str | Path, world: Any, cell: Cell, sizes: ReproduceSiz
     evals: dict[str, Any] = {}
     with evaluation_pool(world, models, workers) as pool:  # its workers start once for the three
         for name in PROTOCOLS:
-            proto = load_protocol(name, LOCATION_NAMES, GRASP_NAMES)
-            proto = subset(proto, sizes.table2_trials) if name == "table2" else subset(proto, sizes.novel_trials,
-                                                                                        spread=True)
+            proto = sized_protocol(name, sizes)
             t0 = time.perf_counter()
             evals[name] = evaluate(models, proto, world, srcs, seed, progress, workers=workers, pool=pool)
             timings[f"evaluate {name}"] = time.perf_counter() - t0

@@ -94,6 +94,13 @@ QUICK = ReproduceSizes(trials=24, epochs=100, table2_trials=4, novel_trials=2)
 """A pipeline check in about a minute or two on two cores."""
 
 
+def sized_protocol(name: str, sz: ReproduceSizes) -> Any:
+    """Built-in protocol ``name`` cut to the run's sizes: Table II's first ``table2_trials``,
+    the others' ``novel_trials`` spread through them (all trials where the size is None)."""
+    proto = load_protocol(name, LOCATION_NAMES, GRASP_NAMES)
+    return subset(proto, sz.table2_trials) if name == "table2" else subset(proto, sz.novel_trials, spread=True)
+
+
 def dataset_fingerprint(ds: Dataset, indices: Sequence[int] | None = None) -> str:
     """Identity of the training data: the dataset's config and the trials used (default: every
     complete one), 16 hex digits."""
@@ -408,8 +415,7 @@ def reproduce(
     evals: dict[str, EvaluationResult] = {}
     with evaluation_pool(world, models, n_workers) as pool:  # its workers start once for the three
         for name in BUILTIN:
-            proto = load_protocol(name, LOCATION_NAMES, GRASP_NAMES)
-            proto = subset(proto, sz.table2_trials) if name == "table2" else subset(proto, sz.novel_trials, spread=True)
+            proto = sized_protocol(name, sz)
             te = time.perf_counter()
             evals[name] = evaluate(models, proto, world, sources, seed, progress, workers=n_workers, pool=pool)
             timings[f"evaluate {name}"] = time.perf_counter() - te
@@ -536,8 +542,7 @@ def _beyond_protocol(name: str, models: Mapping[str, Any], world: WorldConfig,
     """One protocol of :func:`beyond_the_paper`: ``{"paper": ..., "new": ...}``."""
     from pourfeel.control.controller import ControllerParams
 
-    proto = load_protocol(name, LOCATION_NAMES, GRASP_NAMES)
-    proto = subset(proto, sz.table2_trials) if name == "table2" else subset(proto, sz.novel_trials, spread=True)
+    proto = sized_protocol(name, sz)
     done = paper_evals.get(name)
     reuse = [s for s in srcs if done is not None and s in done.sources]
     todo = [s for s in srcs if s not in reuse]

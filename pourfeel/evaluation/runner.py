@@ -338,23 +338,13 @@ def run_trial(trial: ProtocolTrial, index: int, source: str, world: WorldConfig,
 _W: dict[str, Any] = {}
 
 
-def _init_worker(world: WorldConfig, models: Mapping[str, Any] | None, seed: int,
-                 controller: ControllerParams | None = None, live: Any = None) -> None:
-    _W.update(world=world, models=models, seed=seed, controller=controller, live=live)
+def _init_worker(world: WorldConfig, models: Mapping[str, Any] | None, live: Any) -> None:
+    _W.update(world=world, models=models, live=live)
 
 
-def _pool_task(trial: ProtocolTrial, index: int, source: str) -> tuple[str, TrialOutcome]:
-    return source, run_trial(trial, index, source, _W["world"], _W["models"], _W["seed"], _W["controller"],
-                             _W.get("live"))
-
-
-def _init_shared_worker(world: WorldConfig, models: Mapping[str, Any] | None) -> None:
-    _W.update(world=world, models=models)
-
-
-def _shared_task(trial: ProtocolTrial, index: int, source: str, seed: int,
-                 controller: ControllerParams | None) -> tuple[str, TrialOutcome]:
-    return source, run_trial(trial, index, source, _W["world"], _W["models"], seed, controller)
+def _pool_task(trial: ProtocolTrial, index: int, source: str, seed: int,
+               controller: ControllerParams | None) -> tuple[str, TrialOutcome]:
+    return source, run_trial(trial, index, source, _W["world"], _W["models"], seed, controller, _W["live"])
 
 
 class EvaluationPool:
@@ -381,10 +371,11 @@ class EvaluationPool:
 
 
 @contextlib.contextmanager
-def evaluation_pool(world: WorldConfig | None, models: Mapping[str, Any] | None, workers: int):
+def evaluation_pool(world: WorldConfig | None, models: Mapping[str, Any] | None, workers: int,
+                    live: Any = None):
     """An :class:`EvaluationPool` of ``workers`` processes for ``world`` (default world if None)
-    and ``models``, closed on exit; ``None`` for one worker (:func:`evaluate` then pours in
-    this process)."""
+    and ``models`` (every pour streamed to ``live`` too, when given), closed on exit; ``None``
+    for one worker (:func:`evaluate` then pours in this process)."""
     check_workers(workers)
     if workers == 1:
         yield None
@@ -392,8 +383,8 @@ def evaluation_pool(world: WorldConfig | None, models: Mapping[str, Any] | None,
     world = world or WorldConfig()
     # spawn: safe next to threads (Rich's refresh thread, BLAS pools) that fork can deadlock on
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_shared_worker,
-                             initargs=(world, dict(models) if models else None)) as ex:
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                             initargs=(world, dict(models) if models else None, live)) as ex:
         yield EvaluationPool(ex, world, models, workers)
 
 
@@ -495,34 +486,26 @@ def evaluate(
         task_id = prog.add_task(f"evaluating {protocol.name}", total=len(tasks))
         prog.start()
     try:
-        if pool is not None and n_workers > 1:
-            futs = [pool.executor.submit(_shared_task, t, i, s, seed, controller) for t, i, s in tasks]
-            try:
-                for f in as_completed(futs):
-                    s, out = f.result()
-                    results[s][out.index] = out
-                    if prog is not None:
-                        prog.update(task_id, advance=1)
-            except BaseException:
-                for f in futs:  # the pool outlives this call: drop its pours not yet started
-                    f.cancel()
-                raise
-        elif n_workers == 1:
+        if n_workers == 1:
             for t, i, s in tasks:
                 results[s][i] = one(t, i, s, world, used, seed)
                 if prog is not None:
                     prog.update(task_id, advance=1)
         else:
-            # spawn: safe next to threads (Rich's refresh thread, BLAS pools) that fork can deadlock on
-            ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_init_worker,
-                                     initargs=(world, used, seed, controller, live)) as pool:
-                futs = [pool.submit(_pool_task, t, i, s) for t, i, s in tasks]
-                for f in as_completed(futs):
-                    s, out = f.result()
-                    results[s][out.index] = out
-                    if prog is not None:
-                        prog.update(task_id, advance=1)
+            with contextlib.ExitStack() as stack:
+                if pool is None:  # workers of this call's own
+                    pool = stack.enter_context(evaluation_pool(world, used, n_workers, live))
+                futs = [pool.executor.submit(_pool_task, t, i, s, seed, controller) for t, i, s in tasks]
+                try:
+                    for f in as_completed(futs):
+                        s, out = f.result()
+                        results[s][out.index] = out
+                        if prog is not None:
+                            prog.update(task_id, advance=1)
+                except BaseException:
+                    for f in futs:  # a shared pool outlives this call: drop its pours not yet started
+                        f.cancel()
+                    raise
     finally:
         if prog is not None:
             prog.stop()
