@@ -91,13 +91,20 @@ class ServedThread:
 
         self.served = ServedCell(load_world(None, arm="fr3"), ServeOptions(realtime=1.0))
         self.dq: list[tuple] = []
+        self.cmd: list[float] = []  # the wrist velocity the driver commanded, per 1 ms step
         adv = self.served.robot.advance
+        jv = self.served.robot._joint_velocity_control
 
         def advance():
             adv()
             self.dq.append(self.served.robot._state.dq)
 
+        def joint_velocity_control(target_dq):
+            self.cmd.append(float(target_dq[6]))
+            jv(target_dq)
+
         self.served.robot.advance = advance
+        self.served.robot._joint_velocity_control = joint_velocity_control
         self.thread = threading.Thread(target=self.served.serve_forever, daemon=True)
         self.thread.start()
 
@@ -161,6 +168,7 @@ def test_wrist_velocity_stays_inside_the_scaled_limits_and_stops(served, robot):
     vmax = robot.limits["joint_velocity_rad_s"][6]
     amax = robot.limits["joint_acceleration_rad_s2"][6]
     served.dq.clear()
+    served.cmd.clear()
     for _ in range(40):  # ask for twice the scaled limit
         robot.read()
         robot.command_wrist_velocity(2.0 * vmax)
@@ -172,8 +180,16 @@ def test_wrist_velocity_stays_inside_the_scaled_limits_and_stops(served, robot):
     dq7 = np.array(served.dq)[:, 6]
     assert np.abs(dq7).max() > 0.8 * vmax
     assert np.abs(dq7).max() <= vmax * 1.05
-    acc = np.abs(np.diff(dq7[::10]) / 0.01)  # per 10 ms
-    assert acc.max() <= amax * 1.25
+    # Acceleration over 50 ms windows, not per step: the server runs in this process's Python
+    # thread, so on a busy machine it misses 1 ms cycles, repeating the last command and
+    # catching up at the next, and the cell samples its command once per 10 ms tick. A 10 ms
+    # window reads that jitter as up to 1.3x the limit on an idle machine.
+    def peak_acc(v, w=50):
+        return float(np.abs(v[w:] - v[:-w]).max()) / (w * 1e-3)
+
+    cmd = np.array(served.cmd)
+    assert 0.9 * amax <= peak_acc(cmd) <= amax * 1.1  # the driver ramps at the scaled limit ...
+    assert peak_acc(dq7) <= amax * 1.2  # ... and the wrist follows it
     rp = served.served.cell.config.robot  # the measured velocity carries its noise and encoder step
     assert abs(dq7[-1]) < 1e-3 + 4.0 * rp.joint_velocity_noise_std_radps + rp.joint_velocity_resolution_radps
     assert abs(dq7[-10:].mean()) < 1e-3 + 2.0 * rp.joint_velocity_noise_std_radps  # at rest again
