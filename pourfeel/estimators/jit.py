@@ -506,11 +506,32 @@ _lock_warned = threading.Lock()
 _refusals = [""]
 
 
+_checked: dict[tuple[str, int], Path] = {}
+"""Cache folders this process found safe, by (root, user): once ``numba/`` is private to this
+user nobody else can change it, so each kernel after the first needs no walk of its contents
+(24 simulator kernels: a 0.6 s walk each time), only a look that it is still ours and private."""
+
+
+def _still_private(path: Path) -> bool:
+    try:
+        st = os.lstat(path)
+    except OSError:
+        return False
+    return (stat.S_ISDIR(st.st_mode) and st.st_uid == cachedir.uid()
+            and stat.S_IMODE(st.st_mode) & 0o077 == 0)
+
+
 def usable_cache_dir() -> Path | None:
     """:func:`cache_dir` if it is safe, else None after one :class:`KernelCacheWarning` per problem."""
+    key = (str(cachedir.cache_root()), cachedir.uid())
+    known = _checked.get(key)
+    if known is not None and _still_private(known):
+        return known
     try:
-        return cache_dir()
+        where = _checked[key] = cache_dir()
+        return where
     except (UnsafeCache, OSError) as exc:
+        _checked.pop(key, None)
         msg = (f"not using the training-kernel cache: {exc}; the kernel is compiled in memory for this run "
                "(same results, a few seconds more). Remove it, or set POURFEEL_CACHE_DIR to a folder only you can write")
         with _lock_warned:

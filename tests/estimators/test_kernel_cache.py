@@ -215,3 +215,16 @@ def test_training_on_an_unsafe_cache_compiles_in_memory(cache, tmp_path, monkeyp
     ref, _ = train_estimator("proprioceptive", trials, TrainConfig(epochs=2, batch_size=100, engine="torch"), seed=3)
     for k in est.weights:
         np.testing.assert_allclose(est.weights[k], ref.weights[k], rtol=0, atol=1e-5)
+
+
+def test_a_checked_cache_is_walked_once_per_process_until_it_is_no_longer_private(cache, monkeypatch):
+    monkeypatch.setattr(jit, "_checked", {})
+    first = jit.usable_cache_dir()
+    assert first == cache / "numba"
+    walks = []
+    real = jit._check_contents
+    monkeypatch.setattr(jit, "_check_contents", lambda fd, where: (walks.append(where), real(fd, where)))
+    assert jit.usable_cache_dir() == first and walks == []  # the simulator's 24 kernels: one walk
+    os.chmod(first, 0o777)  # opened to others: checked (and tightened) again before use
+    assert jit.usable_cache_dir() == first and walks == [first]
+    assert stat.S_IMODE(first.stat().st_mode) == 0o700
