@@ -17,6 +17,7 @@ reader's API.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -171,6 +172,11 @@ def gather_trials(
         for c, a in cols.items():
             if a.shape != rid.shape:
                 raise DatasetError(f"column {c!r} has {a.shape[0]} rows but trial_ids has {rid.shape[0]}")
+        runs = _contiguous_runs(rid)
+        if runs is not None:  # each trial's rows in one block (a dataset's load): slices, not masks
+            run_ids, bounds = runs
+            tables = [{c: a[b0:b1] for c, a in cols.items()} for b0, b1 in zip(bounds[:-1], bounds[1:], strict=True)]
+            return gather_trials(tables, names, target, run_ids)
         order: dict[Any, None] = dict.fromkeys(rid.tolist())
         tables = []
         for t in order:
@@ -197,6 +203,80 @@ def gather_trials(
         feats.append(np.ascontiguousarray(m[:, :-1]))
         targs.append(np.ascontiguousarray(m[:, -1]))
     return TrialArrays(ids, tuple(feats), tuple(targs), names, tuple(dropped))
+
+
+def _contiguous_runs(rid: np.ndarray) -> tuple[list[Any], list[int]] | None:
+    """The trial ids of ``rid``'s runs of equal ids and the runs' bounds, where every id has one
+    run (each trial's rows together, as a dataset loads them); None otherwise."""
+    if rid.ndim != 1 or rid.shape[0] == 0:
+        return None
+    starts = np.flatnonzero(rid[1:] != rid[:-1]) + 1
+    bounds = [0, *starts.tolist(), int(rid.shape[0])]
+    ids = rid[np.asarray(bounds[:-1])].tolist()
+    if len(set(ids)) != len(ids):
+        return None
+    return ids, bounds
+
+
+def _column_mean_std(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``x.mean(axis=0)`` and ``x.std(axis=0)`` of a C-ordered float64 ``(n, d)`` in two passes
+    over the rows, with numpy's arithmetic: each column summed row after row, divided by n; the
+    deviations squared and summed the same way, divided by n, square-rooted."""
+    n, d = x.shape
+    s = np.zeros(d)
+    for r in range(n):
+        for c in range(d):
+            s[c] += x[r, c]
+    mean = s / n
+    q = np.zeros(d)
+    for r in range(n):
+        for c in range(d):
+            e = x[r, c] - mean[c]
+            q[c] += e * e
+    return mean, np.sqrt(q / n)
+
+
+def _column_apply(x: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """``(x - mean) / std`` of a C-ordered float64 ``(n, d)``, in one pass."""
+    n, d = x.shape
+    out = np.empty((n, d))
+    for r in range(n):
+        for c in range(d):
+            out[r, c] = (x[r, c] - mean[c]) / std[c]
+    return out
+
+
+@functools.cache
+def _normalizer_kernels() -> tuple[Any, Any] | None:
+    """:func:`_column_mean_std` and :func:`_column_apply` compiled (numba, the checked on-disk
+    cache), or None where they are not the same as numpy's in every bit on a few arrays
+    (checked once per process). On a campaign's 540 000 x 46 training rows numpy's temporaries
+    make fitting and applying take ~3 s each; the compiled passes ~0.1 s."""
+    try:
+        import numba
+
+        from pourfeel.estimators.jit import cache_in_checked_folder
+    except ImportError:  # pragma: no cover - numba is a core dependency
+        return None
+    fit = numba.njit(nogil=True, cache=False, error_model="numpy")(_column_mean_std)
+    apply = numba.njit(nogil=True, cache=False, error_model="numpy")(_column_apply)
+    for disp in (fit, apply):
+        cache_in_checked_folder(disp)
+    rng = np.random.default_rng(0)
+    for n, d, scale in ((2, 1, 1.0), (7, 3, 1e-3), (1000, 46, 50.0), (4099, 8, 1e4)):
+        x = rng.normal(size=(n, d)) * scale + rng.normal(size=d) * scale
+        mean, std = fit(x)
+        want_mean, want_std = x.mean(axis=0), x.std(axis=0)
+        if not (np.array_equal(mean, want_mean) and np.array_equal(std, want_std)
+                and np.array_equal(apply(x, want_mean, want_std), (x - want_mean) / want_std)):
+            return None
+    return fit, apply
+
+
+def _compiled_for(x: np.ndarray) -> tuple[Any, Any] | None:
+    if x.ndim != 2 or x.dtype != np.float64 or not x.flags.c_contiguous or x.shape[0] * x.shape[1] < 1 << 16:
+        return None
+    return _normalizer_kernels()
 
 
 @dataclass(frozen=True)
@@ -238,8 +318,8 @@ class Normalizer:
         x = np.asarray(x, dtype=np.float64)
         if x.ndim != 2 or x.shape[0] == 0:
             raise DatasetError(f"cannot fit a normaliser on data of shape {x.shape}; need (n >= 1, d)")
-        mean = x.mean(axis=0)
-        std = x.std(axis=0)
+        kern = _compiled_for(x)
+        mean, std = kern[0](x) if kern is not None else (x.mean(axis=0), x.std(axis=0))
         std = np.where(std < cls.MIN_STD, 1.0, std)
         return cls(mean, std)
 
@@ -249,7 +329,11 @@ class Normalizer:
 
     def apply(self, x: np.ndarray) -> np.ndarray:
         """Normalised copy of ``x`` (shape ``(..., d)``), float64."""
-        return (np.asarray(x, dtype=np.float64) - self.mean) / self.std
+        x = np.asarray(x, dtype=np.float64)
+        kern = _compiled_for(x)
+        if kern is not None and x.shape[1] == self.mean.shape[0]:
+            return kern[1](x, self.mean, self.std)
+        return (x - self.mean) / self.std
 
     def to_json(self) -> dict[str, list[float]]:
         return {"mean": [float(v) for v in self.mean], "std": [float(v) for v in self.std]}

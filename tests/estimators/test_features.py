@@ -40,6 +40,29 @@ def test_gather_per_trial_tables_and_row_mapping_agree():
     np.testing.assert_array_equal(a.features[1][:, 2], trials[1]["ee_fx"])
 
 
+def test_a_row_mapping_with_interleaved_trials_gathers_by_first_appearance():
+    trials = synthetic_trials(3, 20, seed=2)
+    names = feature_names("proprioceptive")
+    rows = {c: np.concatenate([t[c] for t in trials]) for c in (*names, schema.TARGET)}
+    rid = np.repeat([7, 3, 7], 20)  # trial 7's rows in two blocks: not one run per trial
+    arr = gather_trials(rows, names, trial_ids=rid)
+    assert arr.ids == (7, 3)
+    np.testing.assert_array_equal(arr.features[0][:, 2], np.concatenate([trials[0]["ee_fx"], trials[2]["ee_fx"]]))
+    np.testing.assert_array_equal(arr.features[1][:, 2], trials[1]["ee_fx"])
+
+
+def test_normalizer_on_many_rows_is_numpys_mean_std_and_division_bit_for_bit():
+    # from 65 536 values on, fit and apply run compiled passes (where they agree with numpy)
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(20_000, 5)) * [1e-3, 1.0, 40.0, 1e4, 0.0] + [0.0, -2.0, 300.0, 1.0, 5.0]
+    n = Normalizer.fit(x)
+    std = x.std(axis=0)
+    np.testing.assert_array_equal(n.mean, x.mean(axis=0))
+    np.testing.assert_array_equal(n.std, np.where(std < Normalizer.MIN_STD, 1.0, std))
+    np.testing.assert_array_equal(n.apply(x), (x - n.mean) / n.std)
+    np.testing.assert_array_equal(n.apply(x[:, :]), n.apply(np.asfortranarray(x)))  # numpy's path
+
+
 def test_non_finite_rows_are_dropped_and_counted():
     trials = synthetic_trials(2, 40, seed=1)
     trials[0]["ee_fz"][:3] = np.nan
