@@ -125,6 +125,17 @@ def test_kernels_are_cached_in_pourfeels_checked_folder(tmp_path):
     assert (cache / "numba").stat().st_mode & 0o077 == 0
 
 
+def test_a_simulating_process_does_not_import_pytorch():
+    # campaign and evaluation workers pay every import once per process: torch costs ~2.4 s
+    code = ("import sys; from pourfeel.data.collect import run_logged_trial; from pourfeel.sim.world import SimCell, "
+            "WorldConfig; c = SimCell(WorldConfig(), source_ml=200.0, tactile=True); c.tick(); "
+            "import pourfeel.estimators as e; print('torch' in sys.modules, e.KINDS[0], 'torch' in sys.modules)")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True,
+                         cwd=ROOT).stdout.split()
+    assert out == ["False", "proprioceptive", "False"]
+
+
 def test_an_unsafe_cache_folder_means_compiled_in_memory(monkeypatch):
     import pourfeel.estimators.jit as jit
 
