@@ -64,6 +64,7 @@ except ModuleNotFoundError:  # run from a checkout without `pip install -e .`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import mujoco  # noqa: E402
+from revisions import export_revision  # noqa: E402
 
 from pourfeel.control.controller import PourController  # noqa: E402
 from pourfeel.control.feedback import FTFeedback  # noqa: E402
@@ -281,13 +282,6 @@ def _timed_child(root: Path, names: list[str], cpu: int) -> dict:
     out = subprocess.run([sys.executable, "-c", code], cwd=root, env=_child_env(root), check=True,
                          capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
-
-
-def export_revision(rev: str, dest: Path) -> Path:
-    """``git archive`` of revision ``rev`` of this repository, unpacked into ``dest``."""
-    archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev], check=True, capture_output=True).stdout
-    subprocess.run(["tar", "-x", "-C", str(dest)], input=archive, check=True)
-    return dest
 
 
 def compare(rev: str, names: list[str], rounds: int, cpu: int) -> dict:

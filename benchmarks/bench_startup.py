@@ -31,6 +31,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from revisions import export_revision
+
 ROOT = Path(__file__).resolve().parents[1]
 
 _SIM_CHILD = r"""
@@ -73,13 +75,6 @@ def _child(root: Path, code: str, *args: str) -> dict:
     if res.returncode != 0:
         raise SystemExit(f"child in {root} failed: {res.stderr.strip()[-2000:]}")
     return json.loads(res.stdout.strip().splitlines()[-1])
-
-
-def export_revision(rev: str, dest: Path) -> Path:
-    """``git archive`` of revision ``rev`` of this repository, unpacked into ``dest``."""
-    archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev], check=True, capture_output=True).stdout
-    subprocess.run(["tar", "-x", "-C", str(dest)], input=archive, check=True)
-    return dest
 
 
 def measure(trees: dict[str, Path], rounds: int, kinds: list[str]) -> dict:

@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from revisions import export_revision
 
 from pourfeel.estimators.features import KINDS, synthetic_trials
 from pourfeel.estimators.networks import Estimator, init_state
@@ -133,13 +134,7 @@ print(json.dumps({"seconds": h.seconds, "cpu_seconds": time.process_time() - cpu
 
 def unpack_baseline(rev: str, into: str) -> str:
     """The ``pourfeel/`` package of git revision ``rev`` of this repository, unpacked under ``into``."""
-    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    archive = subprocess.run(["git", "-C", repo, "archive", "--format=tar", rev, "pourfeel"],
-                             capture_output=True, check=False)
-    if archive.returncode != 0:
-        raise SystemExit(f"--baseline {rev}: git archive failed: {archive.stderr.decode().strip()}")
-    subprocess.run(["tar", "-x", "-C", into], input=archive.stdout, check=True)
-    return into
+    return str(export_revision(rev, into, ("pourfeel",)))
 
 
 def baseline_run(tree: str, kind: str, args: argparse.Namespace) -> dict[str, Any]:
