@@ -232,11 +232,11 @@ def run_robot(robot_dir: str | Path, world: Any, cell: Cell, sizes: ReproduceSiz
     from pourfeel.data.dataset import Dataset
     from pourfeel.evaluation.reproduce import (
         arm_kinds,
+        evaluate_protocols,
         offline_evaluation,
-        sized_protocol,
         train_models,
     )
-    from pourfeel.evaluation.runner import DEFAULT_SOURCES, evaluate, evaluation_pool
+    from pourfeel.evaluation.runner import DEFAULT_SOURCES
     from pourfeel.sim.population import robot_values
 
     root = Path(robot_dir)
@@ -266,13 +266,7 @@ def run_robot(robot_dir: str | Path, world: Any, cell: Cell, sizes: ReproduceSiz
     t0 = time.perf_counter()
     offline = offline_evaluation(ds, models)
     timings["offline"] = time.perf_counter() - t0
-    evals: dict[str, Any] = {}
-    with evaluation_pool(world, models, workers) as pool:  # its workers start once for the three
-        for name in PROTOCOLS:
-            proto = sized_protocol(name, sizes)
-            t0 = time.perf_counter()
-            evals[name] = evaluate(models, proto, world, srcs, seed, progress, workers=workers, pool=pool)
-            timings[f"evaluate {name}"] = time.perf_counter() - t0
+    evals = dict(evaluate_protocols(models, PROTOCOLS, world, srcs, seed, progress, workers, sizes, timings))
     timings["total"] = time.perf_counter() - t_all
     atomic_write_json(root / EVALUATIONS_FILE, json_safe({n: ev.to_json() for n, ev in evals.items()}))
     doc = {

@@ -25,7 +25,7 @@ import hashlib
 import json
 import multiprocessing
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -99,6 +99,22 @@ def sized_protocol(name: str, sz: ReproduceSizes) -> Any:
     the others' ``novel_trials`` spread through them (all trials where the size is None)."""
     proto = load_protocol(name, LOCATION_NAMES, GRASP_NAMES)
     return subset(proto, sz.table2_trials) if name == "table2" else subset(proto, sz.novel_trials, spread=True)
+
+
+def evaluate_protocols(models: Mapping[str, Any], names: Sequence[str], world: WorldConfig,
+                       sources: Sequence[str], seed: int, progress: bool, workers: int, sz: ReproduceSizes,
+                       timings: dict[str, float]) -> Iterator[tuple[str, EvaluationResult]]:
+    """The built-in protocols ``names``, each cut to the run's sizes (:func:`sized_protocol`),
+    poured with ``sources`` on one evaluation pool whose workers start once for all of them;
+    yields ``(name, result)`` as each finishes (the pool stays open meanwhile), its wall time in
+    ``timings[f"evaluate {name}"]``."""
+    with evaluation_pool(world, models, workers) as pool:
+        for name in names:
+            proto = sized_protocol(name, sz)
+            t0 = time.perf_counter()
+            ev = evaluate(models, proto, world, sources, seed, progress, workers=workers, pool=pool)
+            timings[f"evaluate {name}"] = time.perf_counter() - t0
+            yield name, ev
 
 
 def dataset_fingerprint(ds: Dataset, indices: Sequence[int] | None = None) -> str:
@@ -413,17 +429,13 @@ def reproduce(
 
     # 4. closed loop on the paper's protocols
     evals: dict[str, EvaluationResult] = {}
-    with evaluation_pool(world, models, n_workers) as pool:  # its workers start once for the three
-        for name in BUILTIN:
-            proto = sized_protocol(name, sz)
-            te = time.perf_counter()
-            evals[name] = evaluate(models, proto, world, sources, seed, progress, workers=n_workers, pool=pool)
-            timings[f"evaluate {name}"] = time.perf_counter() - te
-            t_fig = time.perf_counter()
-            key = f"errors_{name}"
-            F.plot_trial_errors(evals[name], root / FIGURES[key][0])
-            figs[key] = FIGURES[key][0]
-            timings["figures"] += time.perf_counter() - t_fig
+    for name, ev in evaluate_protocols(models, BUILTIN, world, sources, seed, progress, n_workers, sz, timings):
+        evals[name] = ev
+        t_fig = time.perf_counter()
+        key = f"errors_{name}"
+        F.plot_trial_errors(ev, root / FIGURES[key][0])
+        figs[key] = FIGURES[key][0]
+        timings["figures"] += time.perf_counter() - t_fig
 
     # 5. beyond the paper: the hybrid source, and the paper's controller next to the new one
     te = time.perf_counter()
