@@ -62,8 +62,6 @@ _A1 = _f8[::1]
 _A2 = _f8[:, ::1]
 
 
-
-
 @intrinsic
 def _fma(typingctx: Any, a: Any, b: Any, c: Any) -> Any:
     """``a * b + c`` rounded once (a fused multiply-add)."""
@@ -1159,9 +1157,6 @@ def kernel(name: str) -> Any:
     return fn
 
 
-"""Every kernel of the simulator."""
-
-
 def warm_up() -> float:
     """Get every kernel ready now; returns the seconds that took in this process (0 when they were)."""
     t0 = time.perf_counter()
@@ -1217,7 +1212,6 @@ def _log_tick(tau: np.ndarray, tbuf: np.ndarray, tsum: np.ndarray, tst: np.ndarr
     row[cols[15]] = cmd
 
 
-
 def _log_tick_packed(PT: np.ndarray, tau: np.ndarray, bt: np.ndarray, buf: np.ndarray, n: int, t: float,
                      q: np.ndarray, dq: np.ndarray, bt0: np.ndarray, wrist: int, tilt: float, fz: float, lip: float,
                      true_n: float, state: float, fb: float, ref: float, cmd: float) -> None:
@@ -1233,8 +1227,6 @@ def _log_tick_packed(PT: np.ndarray, tau: np.ndarray, bt: np.ndarray, buf: np.nd
 G_ARRAYS = 9
 """The arrays :func:`log_tick_packed` reads through its table: the torque window's ring, sum,
 state and mean, the BioTac window's, the row's column starts."""
-
-
 
 
 # ---------------------------------------------------- the nominal arm's kinematics (EE wrench)
@@ -1330,7 +1322,6 @@ def mj_function_address(name: str) -> int | None:
                 continue
         _MJ_FN[name] = addr
     return _MJ_FN[name]
-
 
 
 # ------------------------------------------------------------ the world's physics tick, fused
@@ -1536,7 +1527,6 @@ _SIGS["acos_many"] = (_acos_many, (nt.void(_A1, _A1),))
 _SIGS["matvec3_many"] = (_matvec3_many, (nt.void(_A2, _A2, _A2),))
 
 
-
 # ------------------------------------------------------------------ the world's sensing, fused
 
 
@@ -1716,7 +1706,6 @@ _world_tick_jit = numba.njit(cache=False, error_model="numpy")(_world_tick)
 _SIGS["world_tick_packed"] = (_world_tick_packed, (nt.void(_i8[::1], _A2, _A1, _A1, _A1),))
 
 
-
 # ------------------------------------------------------------------------ noise block filters
 
 
@@ -1770,6 +1759,7 @@ _SIGS["lfilter"] = (_lfilter, (nt.void(_A1, _A1, _A2, _A2, _A2),))
 _SIGS["noise_block"] = (_noise_block, (nt.void(_A2, _A1, _A3, _A2, _A1, _A2, _A2, _A2),))
 
 NAMES = tuple(_SIGS)
+"""Every kernel of the simulator (what :func:`warm_up` builds)."""
 
 
 __all__ = ["BT_K_SIZE", "LOAD_FIELDS", "NAMES", "TORQUE_CROSSTALK", "TORQUE_EXTRA", "TORQUE_HEATING",
