@@ -19,6 +19,8 @@ folded into the wrench; the paper removes the constant part with a baseline take
 
 from __future__ import annotations
 
+import copy
+
 import mujoco
 import numpy as np
 
@@ -38,6 +40,7 @@ class EndEffectorWrench:
 
     def __init__(self, model: mujoco.MjModel, site: str = "end_effector") -> None:
         self._model = model
+        self._site_name = site
         self._data = mujoco.MjData(model)
         self._sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, site)
         if self._sid < 0:
@@ -67,6 +70,12 @@ class EndEffectorWrench:
         self._jjt_q = np.zeros((6, 6))  # J J^T at that q, Cholesky-factored, and its rank (compiled path)
         self._rank_q = 0
         self._fast = _compiled_kinematics(self)
+
+    def __deepcopy__(self, memo: dict) -> EndEffectorWrench:
+        """A fresh instance on a copy of the model: the compiled calls hold its data's addresses."""
+        new = type(self)(copy.deepcopy(self._model, memo), self._site_name)
+        memo[id(self)] = new
+        return new
 
     def jacobian(self, q: np.ndarray) -> np.ndarray:
         """Site Jacobian at ``q`` [rad] (7,): shape (6, 7), rows (v_x, v_y, v_z, w_x, w_y, w_z) in the

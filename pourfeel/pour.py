@@ -39,7 +39,7 @@ from pourfeel.control.feedback import (
 from pourfeel.control.outflow import CupModel
 from pourfeel.data import schema
 from pourfeel.data.groundtruth import fall_time
-from pourfeel.data.logger import Phase, PourLogger, TickExtras
+from pourfeel.data.logger import LipHeight, Phase, PourLogger, TickExtras
 from pourfeel.errors import ConfigError
 from pourfeel.kinematics import EndEffectorWrench
 from pourfeel.robot.base import WRIST_JOINT
@@ -289,8 +289,8 @@ def closed_loop_pour(
         # the logged EE wrench uses the nominal model: what the robot itself can compute; the
         # logged lip height comes from the same kinematics at the same q
         ee = EndEffectorWrench(cell.nominal)
-        logger = PourLogger(ee.wrench)
         lip = _LipHeight(cell, ee)
+        logger = PourLogger(ee.wrench, lip=lip)
     cell.go_to_pour_pose()
     rec = _Recorder(cell, source_ml) if record else None
     # fill the 100 ms windows before the baseline starts
@@ -338,21 +338,12 @@ def closed_loop_pour(
     return res
 
 
-class _LipHeight:
+def _LipHeight(cell: SimCell, ee: EndEffectorWrench) -> LipHeight:
     """:meth:`SimCell.lip_height_above_receiver`'s arithmetic with the lip from ``ee``'s kinematics
     (the same nominal model, so the same lip position bit for bit), which the logged wrench at
     the same q then reuses: one ``mj_kinematics`` per logged tick instead of two."""
-
-    def __init__(self, cell: SimCell, ee: EndEffectorWrench):
-        self._ee = ee
-        self._site = cell.nominal.site("lip").id
-        self._rho_g = WATER_DENSITY * GRAVITY
-        self._area = math.pi * cell.cell.receiver.inner_radius**2
-        self._bottom = cell.cell.receiver_bottom_z
-
-    def __call__(self, q: np.ndarray, received_n: float) -> float:
-        depth = max(received_n, 0.0) / self._rho_g / self._area
-        return max(self._ee.site_z(q, self._site) - (self._bottom + depth), 0.0)
+    return LipHeight(ee, cell.nominal.site("lip").id, WATER_DENSITY * GRAVITY,
+                     math.pi * cell.cell.receiver.inner_radius**2, cell.cell.receiver_bottom_z)
 
 
 _ROWS_FROM = Phase.PRE_TILT
@@ -360,7 +351,7 @@ _ROWS_FROM = Phase.PRE_TILT
 
 
 def _fill_extras(ex, cell: SimCell, snap, c: PourController, feedback_n: float, source_ml: float,
-                 logger, lip: _LipHeight | None = None) -> None:
+                 logger, lip: LipHeight | None = None) -> None:
     """Per-tick values the logger needs from the world and the controller (left as they are on
     the ticks where it writes no row: idle, the baseline, done)."""
     phase = logger.phase
@@ -370,8 +361,10 @@ def _fill_extras(ex, cell: SimCell, snap, c: PourController, feedback_n: float, 
     fz = float(ft[-1, 2]) if ft.shape[0] else 0.0
     base = logger.ft_fz_baseline
     fz0 = base if base == base else fz
-    ex.lip_height_m = (lip(snap.q, fz - fz0) if lip is not None
-                       else cell.lip_height_above_receiver(snap.q, fz - fz0))
+    if lip is not None:  # the logger computes the height from it
+        ex.received_n = fz - fz0
+    else:
+        ex.lip_height_m = cell.lip_height_above_receiver(snap.q, fz - fz0)
     ex.true_poured_n = cell.poured_n_true(source_ml)
     st = c.state
     done = st == State.DONE

@@ -33,6 +33,7 @@ import math
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
@@ -44,6 +45,9 @@ from pourfeel.data.windows import Baseline, RollingMean
 from pourfeel.errors import PourfeelError
 from pourfeel.robot.base import N_ELECTRODES, N_FINGERS, N_JOINTS, WRIST_JOINT, SensorSnapshot
 from pourfeel.sim import kernels
+
+if TYPE_CHECKING:
+    from pourfeel.kinematics import EndEffectorWrench
 
 WrenchFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``wrench_fn(q [rad] (7,), tau_mean [N m] (7,)) -> EE wrench (Fx, Fy, Fz [N], Tx, Ty, Tz [N m]) (6,)``."""
@@ -118,6 +122,8 @@ class TickExtras:
         reference_n: its reference [N].
         wrist_cmd: the wrist velocity command [rad/s].
         tilt: container tilt from upright [rad]; None takes the snapshot's ``tilt``.
+        received_n: weight the receiver holds by the F/T reading [N], from which a logger made
+            with a :class:`LipHeight` computes the lip height (its ``lip_height_m`` is then not read).
     """
 
     lip_height_m: float = math.nan
@@ -127,6 +133,7 @@ class TickExtras:
     reference_n: float = math.nan
     wrist_cmd: float = 0.0
     tilt: float | None = None
+    received_n: float = math.nan
 
 
 _EXTRA_FIELDS = frozenset(TickExtras.__slots__)
@@ -186,17 +193,100 @@ def _f64(x: np.ndarray) -> np.ndarray:
         np.ascontiguousarray(x, dtype=np.float64)
 
 
+class LipHeight:
+    """The logged lip height: the pouring lip's height above the receiver's liquid surface [m],
+    ``max(z_lip(q) - (bottom_z + max(received_n, 0) / rho_g / area), 0)``, the lip from the
+    nominal kinematics ``ee`` (the same :class:`~pourfeel.kinematics.EndEffectorWrench` as the
+    logged wrench: one ``mj_kinematics`` at a q serves both) and the surface from the receiver's
+    geometry and the weight it holds.
+
+    Args:
+        ee: the nominal arm's wrench kinematics.
+        site: id of the lip site in ``ee``'s model.
+        rho_g: the liquid's density times gravity [N/m^3].
+        area_m2: the receiver's inner cross-section [m^2].
+        bottom_z_m: height of the receiver's inner bottom [m].
+    """
+
+    def __init__(self, ee: EndEffectorWrench, site: int, rho_g: float, area_m2: float, bottom_z_m: float) -> None:
+        self.ee, self.site = ee, int(site)
+        self.rho_g, self.area_m2, self.bottom_z_m = float(rho_g), float(area_m2), float(bottom_z_m)
+
+    def __call__(self, q: np.ndarray, received_n: float) -> float:
+        depth = max(received_n, 0.0) / self.rho_g / self.area_m2
+        return max(self.ee.site_z(q, self.site) - (self.bottom_z_m + depth), 0.0)
+
+
+_EE_AGREES: dict[str, bool] = {}
+"""Whether the compiled wrench and lip height (:func:`pourfeel.sim.kernels.ee_wrench`) give the
+Python path's numbers bit for bit on this machine (checked once per process)."""
+
+
+def _ee_table(lip: LipHeight) -> np.ndarray | None:
+    """The table of :func:`pourfeel.sim.kernels.log_tick_ee` for ``lip`` (its kinematics' arrays
+    and MuJoCo's and numpy's BLAS functions), or None where the compiled wrench cannot be used:
+    the kinematics are not compiled, the arm's Jacobian columns are not one block, numpy's
+    BLAS function is not found, or the compiled result differs from the Python path's in a bit."""
+    ee = lip.ee
+    fast = ee._fast
+    fns = [kernels.mj_function_address("mju_cholSolve"), kernels.blas_dgemv_address()]
+    if fast is None or not isinstance(ee._cols, slice) or any(f is None for f in fns):
+        return None
+    fk, fc, fj, fchol, model, data, qpos, qadr = fast[1]
+    d = ee._data
+    arrays = (qpos, qadr, ee._jac_full, fast[2], ee._jjt_q, ee._rhs, ee._out, d.site_xpos,
+              np.array([lip.rho_g, lip.area_m2, lip.bottom_z_m]))
+    assert len(arrays) == kernels.E_ARRAYS
+    tail = (fk, fc, fj, fchol, fns[0], fns[1], model, data, ee._sid, lip.site, ee._cols.start, ee._jac_full.shape[1])
+    assert len(tail) == kernels.E_TAIL
+    EE = kernels.address_table(arrays, tail)
+    lip._table_arrays = arrays  # the addresses stay valid while the LipHeight holds them
+    if "ok" not in _EE_AGREES:
+        _EE_AGREES["ok"] = _ee_agrees(lip, EE)
+    ee._kin_q = None  # the check moved the kinematics
+    return EE if _EE_AGREES["ok"] else None
+
+
+def _ee_agrees(lip: LipHeight, EE: np.ndarray) -> bool:
+    ee = lip.ee
+    fn = kernels.kernel("ee_wrench")
+    rng = np.random.default_rng(0)
+    q0 = ee._data.qpos[ee._qadr].copy()
+    got = np.zeros(7)
+    for k in range(24):
+        q = q0 + rng.normal(scale=0.7, size=7) if k else q0
+        tau = rng.normal(scale=10.0, size=7)
+        received = float(rng.uniform(-1.0, 5.0))
+        rank = fn(EE, q, tau, received, got)
+        ee._kin_q = None
+        h = lip(q, received)
+        try:
+            w = ee.wrench(q, tau)
+        except PourfeelError:
+            continue
+        if not (rank == 6 and np.array_equal(got[:6], w) and got[6] == h):
+            return False
+    return True
+
+
 class PourLogger:
     """One trial's 100 Hz log. Create one per trial.
 
     Args:
         wrench_fn: EE wrench from joints and window-mean torques, see :data:`WrenchFn`.
         params: window and phase lengths.
+        lip: the logged lip height's source: the logger computes the column from each tick's
+            ``TickExtras.received_n`` (None: it logs ``TickExtras.lip_height_m`` as given). With
+            ``wrench_fn`` its kinematics' ``wrench``, a logging tick's wrench, lip height and
+            row are one compiled call (:func:`pourfeel.sim.kernels.log_tick_ee`).
     """
 
-    def __init__(self, wrench_fn: WrenchFn, params: LoggerParams | None = None):
+    def __init__(self, wrench_fn: WrenchFn, params: LoggerParams | None = None, lip: LipHeight | None = None):
         self.params = params or LoggerParams()
         self._wrench_fn = wrench_fn
+        self._lip = lip
+        self._ee_fused = lip is not None and wrench_fn == lip.ee.wrench
+        self._EE: np.ndarray | None = None
         self._tau_win = RollingMean(self.params.torque_window, (N_JOINTS,))
         self._bt_win = RollingMean(self.params.biotac_window, (N_FINGERS, N_ELECTRODES))
         self._idle_tau: deque[np.ndarray] = deque(maxlen=self._tau_win.length)
@@ -220,6 +310,7 @@ class PourLogger:
         self._scal = np.zeros(8)
         self._row_kernel = kernels.kernel("log_row")
         self._tick_kernel = kernels.kernel("log_tick_packed")
+        self._ee_kernel = kernels.kernel("log_tick_ee") if self._ee_fused else None
         self._tick_PT: np.ndarray | None = None
         self._tau_shape = (N_JOINTS,)
         self._bt_shape = (N_FINGERS, N_ELECTRODES)
@@ -398,7 +489,7 @@ class PourLogger:
         sc = self._scal
         sc[0] = snap.tilt if ex.tilt is None else ex.tilt
         sc[1] = self._fz - self._fz0
-        sc[2] = ex.lip_height_m
+        sc[2] = ex.lip_height_m if self._lip is None else self._lip(snap.q, ex.received_n)
         sc[3] = ex.true_poured_n
         sc[4] = ex.state
         sc[5] = ex.feedback_n
@@ -414,8 +505,8 @@ class PourLogger:
         """A copy with windows of its own (the kernel's table of their addresses is made again)."""
         new = type(self).__new__(type(self))
         memo[id(self)] = new
-        new.__dict__.update({k: copy.deepcopy(v, memo) for k, v in self.__dict__.items() if k != "_tick_PT"})
-        new._tick_PT = None
+        new.__dict__.update({k: copy.deepcopy(v, memo) for k, v in self.__dict__.items() if k not in ("_tick_PT", "_EE")})
+        new._tick_PT = new._EE = None
         return new
 
     def _fused_tick(self, snap: SensorSnapshot, extras: TickExtras | Mapping[str, float] | None, t: float) -> bool:
@@ -442,14 +533,33 @@ class PourLogger:
         PT = self._tick_PT
         if PT is None:
             PT = self._tick_PT = _window_table(tw, bw)
-        try:
-            self._tick_kernel(PT, tau, bt, self._buf, self._n, t, q, snap.dq, self._bt0, WRIST_JOINT,
-                              snap.tilt if ex.tilt is None else ex.tilt, self._fz - self._fz0, ex.lip_height_m,
-                              ex.true_poured_n, float(ex.state), ex.feedback_n, ex.reference_n, ex.wrist_cmd)
-        except TypeError:  # a block of another type or layout: the general path
-            return False
-        wrench = np.asarray(self._wrench_fn(q, tw._mean), dtype=np.float64)
-        np.subtract(wrench, self._ee0, out=self._buf[self._n, _S_EE])
+        tilt = snap.tilt if ex.tilt is None else ex.tilt
+        if self._ee_fused:
+            EE = self._EE
+            if EE is None:
+                EE = self._EE = _ee_table(self._lip)
+                if EE is None:
+                    self._ee_fused = False
+        if self._ee_fused:
+            try:
+                rank = self._ee_kernel(PT, EE, tau, bt, self._buf, self._n, t, q, snap.dq, self._bt0, self._ee0,
+                                       WRIST_JOINT, tilt, self._fz - self._fz0, ex.received_n, ex.true_poured_n,
+                                       float(ex.state), ex.feedback_n, ex.reference_n, ex.wrist_cmd)
+            except TypeError:  # a block of another type or layout: the general path
+                return False
+            self._lip.ee._kin_q = None  # the kernel moved the kinematics
+            if rank < 6:
+                self._wrench_fn(q, tw._mean)  # raises the singularity's error
+        else:
+            lip = ex.lip_height_m if self._lip is None else self._lip(q, ex.received_n)
+            try:
+                self._tick_kernel(PT, tau, bt, self._buf, self._n, t, q, snap.dq, self._bt0, WRIST_JOINT, tilt,
+                                  self._fz - self._fz0, lip, ex.true_poured_n, float(ex.state), ex.feedback_n,
+                                  ex.reference_n, ex.wrist_cmd)
+            except TypeError:  # a block of another type or layout: the general path
+                return False
+            wrench = np.asarray(self._wrench_fn(q, tw._mean), dtype=np.float64)
+            np.subtract(wrench, self._ee0, out=self._buf[self._n, _S_EE])
         self._n += 1
         if self._phase is Phase.POST_TARGET and t >= self._t_end - _EPS_S:
             self._phase = Phase.DONE

@@ -1324,6 +1324,145 @@ def mj_function_address(name: str) -> int | None:
     return _MJ_FN[name]
 
 
+@intrinsic
+def _call_dgemv(typingctx: Any, fn: Any, m: Any, n: Any, a: Any, lda: Any, x: Any, y: Any) -> Any:
+    """``y = A x`` for the ``m`` x ``n`` row-major matrix at address ``a`` (row stride ``lda``
+    values) and the vectors at addresses ``x`` and ``y``, through the C function at ``fn`` called
+    as CBLAS's ``dgemv`` with 64-bit integers: ``fn(ColMajor, Trans, n, m, 1.0, a, lda, x, 1, 0.0,
+    y, 1)``, the call numpy's matmul makes for a matrix times a vector."""
+    if not all(isinstance(v, nt.Integer) for v in (fn, m, n, a, lda, x, y)):
+        return None
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        i32, i64, d = ir.IntType(32), ir.IntType(64), ir.DoubleType()
+        dp = d.as_pointer()
+        f = builder.inttoptr(args[0], ir.FunctionType(ir.VoidType(), [i32, i32, i64, i64, d, dp, i64, dp, i64, d, dp,
+                                                                      i64]).as_pointer())
+        one = ir.Constant(i64, 1)
+        builder.call(f, [ir.Constant(i32, 102), ir.Constant(i32, 112), args[2], args[1], ir.Constant(d, 1.0),
+                         builder.inttoptr(args[3], dp), args[4], builder.inttoptr(args[5], dp), one,
+                         ir.Constant(d, 0.0), builder.inttoptr(args[6], dp), one])
+        return context.get_dummy_value()
+
+    return nt.void(fn, m, n, a, lda, x, y), codegen
+
+
+@intrinsic
+def _call_mj_cholsolve(typingctx: Any, fn: Any, res: Any, mat: Any, vec: Any, n: Any) -> Any:
+    """Call the C function at address ``fn`` as ``void fn(double *res, const double *mat, const
+    double *vec, int n)`` (MuJoCo's ``mju_cholSolve``); every argument an integer."""
+    if not all(isinstance(v, nt.Integer) for v in (fn, res, mat, vec, n)):
+        return None
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        dp, i32 = ir.DoubleType().as_pointer(), ir.IntType(32)
+        f = builder.inttoptr(args[0], ir.FunctionType(ir.VoidType(), [dp, dp, dp, i32]).as_pointer())
+        builder.call(f, [builder.inttoptr(args[1], dp), builder.inttoptr(args[2], dp), builder.inttoptr(args[3], dp),
+                         builder.trunc(args[4], i32)])
+        return context.get_dummy_value()
+
+    return nt.void(fn, res, mat, vec, n), codegen
+
+
+_BLAS_FN: dict[str, int | None] = {}
+
+
+def blas_dgemv_address() -> int | None:
+    """Address of ``cblas_dgemv`` in the OpenBLAS that numpy itself loaded (its wheel's
+    ``scipy_cblas_dgemv64_``: 64-bit integers), or None where numpy was built against another
+    BLAS: the function numpy's matmul calls for a matrix times a vector, so that compiled code
+    can compute the same products bit for bit (the caller still checks that it does)."""
+    if "dgemv" not in _BLAS_FN:
+        import ctypes
+        import glob
+        import os
+
+        here = os.path.dirname(np.__file__)
+        addr = None
+        for path in sorted(glob.glob(here + ".libs/*openblas64_*") + glob.glob(os.path.join(here, ".dylibs", "*openblas64_*"))):
+            try:
+                addr = ctypes.cast(ctypes.CDLL(path).scipy_cblas_dgemv64_, ctypes.c_void_p).value
+                break
+            except (OSError, AttributeError):
+                continue
+        _BLAS_FN["dgemv"] = addr
+    return _BLAS_FN["dgemv"]
+
+
+# The arrays the logged wrench and lip height read through their table EE (made once by the
+# logger from the nominal arm's EndEffectorWrench and its lip geometry), then its integers.
+(E_QPOS, E_QADR, E_JAC, E_COLS, E_JJT, E_RHS, E_OUT, E_SXPOS, E_LIPK) = range(9)
+E_ARRAYS = 9
+(E_FK, E_FC, E_FJ, E_FCHOL, E_FSOLVE, E_FGEMV, E_MODEL, E_DATA, E_SITE, E_LIP, E_COL0, E_LDA) = range(12)
+E_TAIL = 12
+
+
+def _ee_pose(EE: np.ndarray, q: np.ndarray, received: float) -> tuple[int, float]:
+    """The nominal arm's kinematics at ``q`` (:func:`ee_kinematics`) and the lip's height above
+    the receiver's liquid surface, ``max(z_lip - (bottom + max(received, 0) / rho_g / area), 0)``
+    (``received``: the weight the receiver holds [N]; ``LipHeight``'s arithmetic, Python's
+    ``max`` included). Returns the factor's rank and the height."""
+    e = 4 * E_ARRAYS
+    rank = _ee_kinematics_jit(EE[e + E_FK], EE[e + E_FC], EE[e + E_FJ], EE[e + E_FCHOL], EE[e + E_MODEL],
+                              EE[e + E_DATA], _pv1_jit(EE, E_QPOS), _pi1_jit(EE, E_QADR), q, _pv2_jit(EE, E_JAC),
+                              EE[e + E_SITE], _pi1_jit(EE, E_COLS), _pv2_jit(EE, E_JJT))
+    k = _pv1_jit(EE, E_LIPK)
+    z = _pv2_jit(EE, E_SXPOS)[EE[e + E_LIP], 2]
+    r = 0.0 if 0.0 > received else received
+    h = z - (k[2] + r / k[0] / k[1])
+    return rank, (0.0 if 0.0 > h else h)
+
+
+def _ee_solve(EE: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """The wrench J^{+T} tau from the kinematics :func:`ee_pose` left (J J^T factored): ``J tau``
+    through numpy's own BLAS call (:func:`blas_dgemv_address`), then MuJoCo's C ``mju_cholSolve``,
+    ``EndEffectorWrench.wrench``'s two steps. Returns the output array (6,) of the table."""
+    e = 4 * E_ARRAYS
+    jac, rhs, out = _pv2_jit(EE, E_JAC), _pv1_jit(EE, E_RHS), _pv1_jit(EE, E_OUT)
+    _call_dgemv(EE[e + E_FGEMV], 6, tau.shape[0], jac.ctypes.data + 8 * EE[e + E_COL0], EE[e + E_LDA],
+                tau.ctypes.data, rhs.ctypes.data)
+    _call_mj_cholsolve(EE[e + E_FSOLVE], out.ctypes.data, _pv2_jit(EE, E_JJT).ctypes.data, rhs.ctypes.data, 6)
+    return out
+
+
+def _ee_wrench(EE: np.ndarray, q: np.ndarray, tau: np.ndarray, received: float, out: np.ndarray) -> int:
+    """:func:`ee_pose` then :func:`ee_solve` at ``q`` with ``tau``: ``out`` (7,) the wrench, then
+    the lip height (what :func:`log_tick_ee` computes, for the logger's check against the Python
+    path). Returns the rank; the wrench is left as it was below rank 6."""
+    rank, h = _ee_pose_jit(EE, q, received)
+    out[6] = h
+    if rank < 6:
+        return rank
+    w = _ee_solve_jit(EE, tau)
+    for j in range(6):
+        out[j] = w[j]
+    return rank
+
+
+def _log_tick_ee(PT: np.ndarray, EE: np.ndarray, tau: np.ndarray, bt: np.ndarray, buf: np.ndarray, n: int,
+                 t: float, q: np.ndarray, dq: np.ndarray, bt0: np.ndarray, ee0: np.ndarray, wrist: int, tilt: float,
+                 fz: float, received: float, true_n: float, state: float, fb: float, ref: float,
+                 cmd: float) -> int:
+    """A logging tick with the wrench and the lip height in the same call: :func:`ee_pose` at
+    ``q`` (the lip height), :func:`log_tick_packed`'s window pushes and row, then the EE wrench
+    columns from the new torque mean (:func:`ee_solve`) minus their baseline ``ee0``. Returns
+    the rank of J J^T; below 6 the wrench columns are left unwritten (the caller raises)."""
+    rank, lip = _ee_pose_jit(EE, q, received)
+    row = buf[n]
+    cols = _pi1_jit(PT, G_COLS)
+    tmean = _pv1_jit(PT, G_TMEAN)
+    _log_tick_jit(tau, _pv2_jit(PT, G_TBUF), _pv1_jit(PT, G_TSUM), _pi1_jit(PT, G_TST), tmean, bt,
+                  _pv2_jit(PT, G_BBUF), _pv1_jit(PT, G_BSUM), _pi1_jit(PT, G_BST), _pv1_jit(PT, G_BMEAN), row,
+                  cols, t, q, dq, bt0, wrist, tilt, fz, lip, true_n, state, fb, ref, cmd)
+    if rank < 6:
+        return rank
+    w = _ee_solve_jit(EE, tmean)
+    c = cols[4]
+    for j in range(6):
+        row[c + j] = w[j] - ee0[j]
+    return rank
+
+
 # ------------------------------------------------------------ the world's physics tick, fused
 
 _T27 = 134217729.0  # 2**27 + 1: Veltkamp's splitting constant
@@ -1426,7 +1565,7 @@ C_SIZE = 7
 I_SIZE = 7
 
 
-def _world_tick(mj_step: int, model: int, data: int, X: np.ndarray, C: np.ndarray, I: np.ndarray,
+def _world_tick(mj_step: int, model: int, data: int, X: np.ndarray, C: np.ndarray, ix: np.ndarray,
                 ctrl: np.ndarray, sens: np.ndarray, tau_adr: np.ndarray, sub: np.ndarray, w_sub: np.ndarray,
                 qvel: np.ndarray, site_xmat: np.ndarray, site_xpos: np.ndarray, body_mass: np.ndarray,
                 body_ipos: np.ndarray, body_inertia: np.ndarray, xfrc: np.ndarray, S: np.ndarray, K: np.ndarray,
@@ -1436,7 +1575,7 @@ def _world_tick(mj_step: int, model: int, data: int, X: np.ndarray, C: np.ndarra
     """``SimCell._physics_tick`` in one call, the same operations in the same order (bit for bit):
     the wrist command through the servo lag and the speed and acceleration limits (state ``X``,
     constants ``C``), its ramp over the tick (with the command's delay ``X[X_DELAY]`` [s] when
-    ``I[I_JITTER]``: :func:`pourfeel.sim.world.jittered_ramp`), the physics steps
+    ``ix[I_JITTER]``: :func:`pourfeel.sim.world.jittered_ramp`), the physics steps
     (:func:`substeps`, :func:`substeps_profile`), the tilt and the pour direction from the
     cup's frame (Python's ``max``/``min``, ``math.acos`` and CPython's ``math.hypot``:
     :func:`py_hypot`), :func:`liquid_step` (``S`` ... ``out`` its arguments), and the water's
@@ -1463,8 +1602,8 @@ def _world_tick(mj_step: int, model: int, data: int, X: np.ndarray, C: np.ndarra
     h = dt / n
     kvkp = C[C_KVKP]
     q7 = X[X_Q7]
-    wrist = I[I_WRIST]
-    if I[I_JITTER]:
+    wrist = ix[I_WRIST]
+    if ix[I_JITTER]:
         delay = X[X_DELAY]
         w_prev = X[X_JW]
         d_prev = X[X_JD]
@@ -1482,7 +1621,7 @@ def _world_tick(mj_step: int, model: int, data: int, X: np.ndarray, C: np.ndarra
     else:
         q7 = _substeps_jit(mj_step, model, data, ctrl, sens, tau_adr, sub, wrist, w0, (w - w0) / n, h, q7, kvkp)
     X[X_Q7] = q7
-    cs = I[I_CUPSITE]
+    cs = ix[I_CUPSITE]
     zc = site_xmat[cs, 8]
     cos_t = zc if zc < 1.0 else 1.0  # min(1.0, zc)
     cos_t = cos_t if cos_t > -1.0 else -1.0  # max(-1.0, .)
@@ -1492,13 +1631,13 @@ def _world_tick(mj_step: int, model: int, data: int, X: np.ndarray, C: np.ndarra
     nx = _py_hypot_jit(px, py)
     if nx == 0.0:
         nx = 1.0
-    ls = I[I_LIPSITE]
-    _liquid_step_jit(S, K, zh, P, V, D, ret, weir, ext, CT, dt, theta, C[C_SIGN] * qvel[I[I_V7]],
+    ls = ix[I_LIPSITE]
+    _liquid_step_jit(S, K, zh, P, V, D, ret, weir, ext, CT, dt, theta, C[C_SIGN] * qvel[ix[I_V7]],
                      site_xpos[ls, 0], site_xpos[ls, 1], site_xpos[ls, 2], px / nx, py / nx, load, impact, landed,
                      scratch, out)
     X[X_THETA] = theta
     # the water's load on the cup (SimCell._set_liquid_load)
-    b = I[I_LIQBODY]
+    b = ix[I_LIQBODY]
     mass = out[O_MASS]
     mass = 1e-6 if 1e-6 > mass else mass  # max(mass, 1e-6)
     body_mass[b] = mass
@@ -1511,7 +1650,7 @@ def _world_tick(mj_step: int, model: int, data: int, X: np.ndarray, C: np.ndarra
     body_inertia[b, 1] = ii
     body_inertia[b, 2] = 2 * ii
     fx, fy, fz = out[O_FX], out[O_FY], out[O_FZ]
-    cb = I[I_CUPBODY]
+    cb = ix[I_CUPBODY]
     for i in range(3):
         xfrc[cb, i] = _fma(site_xmat[cs, 3 * i + 2], fz, _fma(site_xmat[cs, 3 * i], fx, site_xmat[cs, 3 * i + 1] * fy))
 
@@ -1702,6 +1841,14 @@ _log_tick_jit = numba.njit(cache=False, error_model="numpy")(_log_tick)
 _SIGS["log_tick_packed"] = (_log_tick_packed, tuple(
     nt.void(_i8[::1], _A2, bt_t[:, :, ::1], _A2, _i8, _f8, _A1, _A1, _A1, _i8, _f8, _f8, _f8, _f8, _f8, _f8, _f8, _f8)
     for bt_t in (_i2, _f8)))
+_ee_kinematics_jit = numba.njit(cache=False, error_model="numpy")(_ee_kinematics)
+_ee_pose_jit = numba.njit(cache=False, error_model="numpy")(_ee_pose)
+_ee_solve_jit = numba.njit(cache=False, error_model="numpy")(_ee_solve)
+"""Pieces of :func:`ee_wrench` and :func:`log_tick_ee` (compiled into them)."""
+_SIGS["ee_wrench"] = (_ee_wrench, (_i8(_i8[::1], _A1, _A1, _f8, _A1),))
+_SIGS["log_tick_ee"] = (_log_tick_ee, tuple(
+    _i8(_i8[::1], _i8[::1], _A2, bt_t[:, :, ::1], _A2, _i8, _f8, _A1, _A1, _A1, _A1, _i8, _f8, _f8, _f8, _f8, _f8, _f8,
+        _f8, _f8) for bt_t in (_i2, _f8)))
 _world_tick_jit = numba.njit(cache=False, error_model="numpy")(_world_tick)
 _SIGS["world_tick_packed"] = (_world_tick_packed, (nt.void(_i8[::1], _A2, _A1, _A1, _A1),))
 
