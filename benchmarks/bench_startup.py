@@ -4,7 +4,10 @@ Two measurements, each in fresh child processes (one core each, one at a time):
 
 1. ``sim_process``: a simulating process (a campaign worker, an evaluation worker) from its
    first import to the end of its first logged campaign trial: the imports, the simulator
-   kernels' load from the on-disk cache, one trial. Also says whether PyTorch was imported.
+   kernels' load from the on-disk cache, one trial; then ``exit_s``, from the end of its work
+   to the end of the process (what a pool waits for when it closes), with what pourfeel's
+   workers do at their start where the tree has it (:func:`pourfeel.fastexit.register`). Also
+   says whether PyTorch was imported.
 2. ``prepare``: :func:`pourfeel.estimators.training.prepare` per estimator on campaign-sized
    data (250 synthetic pour-shaped trials of 2600 rows, given as one row mapping with trial ids,
    the way a dataset loads them): gathering the trials, the split, fitting and applying the
@@ -29,6 +32,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 from revisions import export_revision
@@ -38,6 +42,11 @@ ROOT = Path(__file__).resolve().parents[1]
 _SIM_CHILD = r"""
 import json, os, sys, time
 t0 = time.perf_counter()
+try:  # what pourfeel's worker processes do first, in trees that have it
+    from pourfeel import fastexit
+    fastexit.register()
+except ImportError:
+    pass
 from pourfeel.data.campaign import sample_trial
 from pourfeel.data.collect import run_logged_trial
 from pourfeel.sim.world import WorldConfig
@@ -45,7 +54,7 @@ t1 = time.perf_counter()
 run_logged_trial(sample_trial(0, 0), WorldConfig())
 t2 = time.perf_counter()
 print(json.dumps({"import_s": t1 - t0, "first_trial_s": t2 - t1, "total_s": t2 - t0,
-                  "torch_imported": "torch" in sys.modules}))
+                  "torch_imported": "torch" in sys.modules, "end_wall": time.time()}), flush=True)
 """
 
 _PREP_CHILD = r"""
@@ -72,9 +81,13 @@ print(json.dumps(out))
 def _child(root: Path, code: str, *args: str) -> dict:
     env = dict(os.environ, PYTHONPATH=str(root))
     res = subprocess.run([sys.executable, "-c", code, *args], cwd=root, env=env, capture_output=True, text=True)
+    ended = time.time()
     if res.returncode != 0:
         raise SystemExit(f"child in {root} failed: {res.stderr.strip()[-2000:]}")
-    return json.loads(res.stdout.strip().splitlines()[-1])
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    if "end_wall" in out:
+        out["exit_s"] = ended - out.pop("end_wall")
+    return out
 
 
 def measure(trees: dict[str, Path], rounds: int, kinds: list[str]) -> dict:
@@ -87,7 +100,7 @@ def measure(trees: dict[str, Path], rounds: int, kinds: list[str]) -> dict:
             runs[name]["prep"].append(_child(root, _PREP_CHILD, ",".join(kinds)))
     out = {}
     for name, r in runs.items():
-        sim = {k: [x[k] for x in r["sim"]] for k in ("import_s", "first_trial_s", "total_s")}
+        sim = {k: [x[k] for x in r["sim"]] for k in ("import_s", "first_trial_s", "total_s", "exit_s")}
         out[name] = {
             "sim_process": {k: {"best": min(v), "median": statistics.median(v)} for k, v in sim.items()},
             "torch_imported": r["sim"][0]["torch_imported"],

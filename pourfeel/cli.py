@@ -21,6 +21,7 @@ from rich.markup import escape
 from rich.table import Table
 from typer.core import TyperGroup
 
+from pourfeel import fastexit
 from pourfeel.errors import PourfeelError
 
 EXIT_BAD_INPUT = 2
@@ -51,6 +52,7 @@ class _Group(TyperGroup):
     def main(self, args: Any = None, prog_name: str | None = None, complete_var: str | None = None,
              standalone_mode: bool = True, **extra: Any) -> Any:
         argv = list(sys.argv[1:] if args is None else args)
+        fastexit.register()
         if not standalone_mode:
             return super().main(argv, prog_name, complete_var, standalone_mode=False, **extra)
         try:  # typer >= 0.20 ships its own copy of click

@@ -41,6 +41,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pyarrow as pa
 
+from pourfeel import fastexit
 from pourfeel.config import Params, param
 from pourfeel.data.dataset import Dataset, DatasetInfo, TrialRecord, write_trial_file
 from pourfeel.errors import ConfigError, PourfeelError
@@ -283,6 +284,7 @@ def _worker_init(campaign_pid: int, direct_child: bool) -> None:
     prctl). With ``forkserver`` the parent is the fork server, which ends with the campaign.
     Ctrl-C in a terminal reaches the whole process group: the worker ignores it and the campaign
     process stops the pool itself."""
+    fastexit.register()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if hasattr(signal, "SIGTERM"):
         signal.signal(signal.SIGTERM, signal.SIG_DFL)

@@ -32,6 +32,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from pourfeel import fastexit
 from pourfeel.config import flatten
 from pourfeel.data import schema
 from pourfeel.data.campaign import CampaignParams
@@ -240,7 +241,7 @@ def train_models(dataset_dir: str | Path, model_dir: str | Path, epochs: int, se
         names = [*todo, *(["hybrid"] if hybrid is not None else [])]
         prog, task = _bar(progress, f"training {', '.join(names)}", jobs)
         try:
-            with ProcessPoolExecutor(parallel, mp_context=ctx) as pool:
+            with ProcessPoolExecutor(parallel, mp_context=ctx, initializer=fastexit.register) as pool:
                 # the slowest (tactile kinds) first and the short hybrid last, so the tail is short
                 order = sorted(todo, key=lambda k: -len(feature_names(k)))
                 futs = [pool.submit(_train_one, str(ds.root), k, cfg_json, seed, fp, str(mdir), indices)

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from pourfeel import fastexit
 from pourfeel.control.controller import ControllerParams
 from pourfeel.errors import ConfigError, PourfeelError
 from pourfeel.evaluation.protocols import Protocol, ProtocolTrial, load_protocol
@@ -339,6 +340,7 @@ _W: dict[str, Any] = {}
 
 
 def _init_worker(world: WorldConfig, models: Mapping[str, Any] | None, live: Any) -> None:
+    fastexit.register()
     _W.update(world=world, models=models, live=live)
 
 

@@ -28,13 +28,27 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
-import scipy.linalg
-import scipy.signal
 
 from pourfeel.config import Params, param
 from pourfeel.errors import PourfeelError
 from pourfeel.robot.base import N_JOINTS
 from pourfeel.sim import kernels
+
+
+def _signal():  # noqa: ANN202 - the module
+    """``scipy.signal``, imported on first use: it takes ~0.7 s (it imports ``scipy.stats``), which a
+    process that only configures a world or drives a campaign's workers never needs."""
+    import scipy.signal
+
+    return scipy.signal
+
+
+def _linalg():  # noqa: ANN202 - the module
+    """``scipy.linalg``, imported on first use (as :func:`_signal`)."""
+    import scipy.linalg
+
+    return scipy.linalg
+
 
 N_LARGE_JOINTS = 4
 """Joints 1-4 carry the large actuator (Gen3 39 N m, FR3 87 N m), joints 5-7 the small one (9 / 12 N m)."""
@@ -145,7 +159,7 @@ def _block_filter(b: np.ndarray, a: np.ndarray) -> Callable[[np.ndarray, np.ndar
         rng = np.random.default_rng(0x1F)
         x = rng.standard_normal((512, 3))
         z0 = rng.standard_normal((L - 1, 3))
-        want, zf = scipy.signal.lfilter(b, a, x, axis=0, zi=z0)
+        want, zf = _signal().lfilter(b, a, x, axis=0, zi=z0)
         z, y = z0.copy(), np.empty_like(x)
         kern(bb, aa, x, z, y)
         _FILTER_OK[key] = bool(np.array_equal(y, want) and np.array_equal(z, zf))
@@ -228,7 +242,7 @@ def _colored(rng: np.random.Generator, std: np.ndarray, taus: tuple[float, ...],
                 y = np.empty_like(w)
                 filters[c](w, np.ascontiguousarray((a[c] * state[c])[None]), y)
             else:
-                y, _ = scipy.signal.lfilter([1.0], [1.0, -a[c]], w, axis=0, zi=(a[c] * state[c])[None])
+                y, _ = _signal().lfilter([1.0], [1.0, -a[c]], w, axis=0, zi=(a[c] * state[c])[None])
             state[c] = y[-1]
             out += y
         return out
@@ -827,9 +841,9 @@ class LowPass:
         if not 0.0 < cutoff_hz < 0.5 * fs_hz:
             raise SensorInputError(
                 f"cutoff {cutoff_hz} Hz must lie in (0, {0.5 * fs_hz}) Hz for a {fs_hz} Hz filter")
-        b, a = scipy.signal.butter(order, cutoff_hz, btype="low", fs=fs_hz)
-        A, B, C, D = scipy.signal.tf2ss(b, a)
-        P = scipy.linalg.solve_discrete_lyapunov(A, B @ B.T)
+        b, a = _signal().butter(order, cutoff_hz, btype="low", fs=fs_hz)
+        A, B, C, D = _signal().tf2ss(b, a)
+        P = _linalg().solve_discrete_lyapunov(A, B @ B.T)
         gain = math.sqrt(float((C @ P @ C.T)[0, 0] + D[0, 0] ** 2))
         return cls(b=b, a=a, A=A, B=B[:, 0], C=C[0], D=float(D[0, 0]), noise_gain=gain)
 
@@ -931,7 +945,7 @@ class ForceTorquePlate:
                     y = np.empty_like(w)
                     fast(w, zi, y)  # zi advanced in place
                 else:
-                    y, zi = scipy.signal.lfilter(self.filter.b, self.filter.a, w, axis=0, zi=zi)
+                    y, zi = _signal().lfilter(self.filter.b, self.filter.a, w, axis=0, zi=zi)
                 rows += y[self._decim - 1::self._decim]
             return rows
 
@@ -1012,13 +1026,13 @@ class ForceTorquePlate:
         sample, which is taken at t = 0.
         """
         n = int(round(duration_s * FT_INPUT_RATE_HZ))
-        y = scipy.signal.lfilter(self.filter.b, self.filter.a, np.full(n, amplitude_n))
+        y = _signal().lfilter(self.filter.b, self.filter.a, np.full(n, amplitude_n))
         idx = np.arange(self._decim - 1, n, self._decim)
         return idx / FT_INPUT_RATE_HZ, y[idx]
 
     def frequency_response(self, f_hz: np.ndarray) -> np.ndarray:
         """Gain |H(f)| of the internal low-pass at frequencies ``f_hz`` [Hz]."""
-        _, h = scipy.signal.freqz(self.filter.b, self.filter.a, worN=np.asarray(f_hz, float),
+        _, h = _signal().freqz(self.filter.b, self.filter.a, worN=np.asarray(f_hz, float),
                                   fs=FT_INPUT_RATE_HZ)
         return np.abs(h)
 
