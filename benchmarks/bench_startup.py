@@ -42,11 +42,12 @@ ROOT = Path(__file__).resolve().parents[1]
 _SIM_CHILD = r"""
 import json, os, sys, time
 t0 = time.perf_counter()
-try:  # what pourfeel's worker processes do first, in trees that have it
+import pourfeel
+# what pourfeel's worker processes do first, in trees that have it (looked up in this tree only:
+# an editable install of another tree would otherwise supply the module)
+if os.path.exists(os.path.join(os.path.dirname(pourfeel.__file__), "fastexit.py")):
     from pourfeel import fastexit
     fastexit.register()
-except ImportError:
-    pass
 from pourfeel.data.campaign import sample_trial
 from pourfeel.data.collect import run_logged_trial
 from pourfeel.sim.world import WorldConfig
