@@ -588,7 +588,7 @@ class BioTacPair:
 
         def draw(_k0: int) -> np.ndarray:
             if sn > 0.0:
-                return base + sn * noise_rng.standard_normal((_NOISE_ROWS, *shape))
+                return base + sn * kernels.standard_normal(noise_rng, (_NOISE_ROWS, *shape))
             return np.broadcast_to(base, (_NOISE_ROWS, *shape)).copy()
 
         self._rows = RowStream(draw)

@@ -28,7 +28,13 @@ Python's, not the arithmetic's (``benchmarks/bench_sim.py`` measures both):
   arrive as one table of addresses and shapes, since numba converts each array argument on
   every call (~0.07 us each); :func:`log_tick_packed` the same for :func:`log_tick`;
 * :func:`noise_block` and :func:`lfilter`: the torque sensors' white plus coloured noise and the
-  F/T plate's low-pass over a block of pre-drawn normals, scipy's filter loop in scipy's order.
+  F/T plate's low-pass over a block of pre-drawn normals, scipy's filter loop in scipy's order;
+  :func:`normals`: the sensors' blocks of normal draws themselves, by numba's ``Generator``
+  (numpy's ziggurat on the same bit generator, ~3x faster than numpy's own loop here; checked
+  once per process: :func:`standard_normal`);
+* :func:`log_tick_ee` (:func:`ee_wrench` for its check): a logging tick with the nominal arm's
+  kinematics, the lip height and the ``J^{+T}`` wrench in the same call, ``J tau`` through the
+  ``cblas_dgemv`` that numpy's matmul itself calls (:func:`blas_dgemv_address`).
 
 The sensor classes keep their state in preallocated arrays and pass them in; the kernels write
 into them. ``exp``/``tanh``/``sin`` come from the C library here and from numpy's own vector
@@ -1905,9 +1911,61 @@ def _noise_block(wn: np.ndarray, scale: np.ndarray, cn: np.ndarray, drive: np.nd
 _SIGS["lfilter"] = (_lfilter, (nt.void(_A1, _A1, _A2, _A2, _A2),))
 _SIGS["noise_block"] = (_noise_block, (nt.void(_A2, _A1, _A3, _A2, _A1, _A2, _A2, _A2),))
 
+# ------------------------------------------------------------------------ normal draws
+
+
+def _normals(rng: np.random.Generator, out: np.ndarray) -> None:
+    """``out[:] = rng.standard_normal(out.shape[0])`` by numba's ``Generator``: numpy's ziggurat on
+    the same bit generator, whose state it advances in place (the caller checks that the numbers
+    and the stream's continuation are numpy's: :func:`standard_normal`)."""
+    for i in range(out.shape[0]):
+        out[i] = rng.standard_normal()
+
+
+_SIGS["normals"] = (_normals, (nt.void(nt.NumPyRandomGeneratorType("NumPyRandomGeneratorType"), _A1),))
+
+_NORMALS_OK: list[bool] = []
+
+
+def _normals_agree() -> bool:
+    """Whether :func:`normals` draws numpy's numbers here and leaves each generator where numpy's
+    draw would (checked once per process on generators of every bit generator numpy ships,
+    with numpy's draws before and after)."""
+    try:
+        fn = kernel("normals")
+        for k, bg in enumerate((np.random.PCG64, np.random.PCG64DXSM, np.random.Philox, np.random.SFC64,
+                                np.random.MT19937)):
+            want, got = np.random.Generator(bg(k)), np.random.Generator(bg(k))
+            a, b = want.standard_normal(37), got.standard_normal(37)
+            x = want.standard_normal((300, 7))
+            y = np.empty((300, 7))
+            fn(got, y.reshape(-1))
+            if not (np.array_equal(a, b) and np.array_equal(x, y)
+                    and np.array_equal(want.standard_normal(64), got.standard_normal(64))
+                    and np.array_equal(want.uniform(0.0, 1.0, 8), got.uniform(0.0, 1.0, 8))):
+                return False
+        return True
+    except Exception:  # noqa: BLE001 - any failure: numpy draws
+        return False
+
+
+def standard_normal(rng: np.random.Generator, shape: int | tuple[int, ...]) -> np.ndarray:
+    """``rng.standard_normal(shape)`` (float64, C order), the same numbers and the generator left
+    in the same state, drawn by compiled code (:func:`normals`, ~3x faster than numpy's own
+    loop here) where that was checked to agree in this process; numpy's draw otherwise."""
+    if not _NORMALS_OK:
+        _NORMALS_OK.append(_normals_agree())
+    if not _NORMALS_OK[0] or type(rng) is not np.random.Generator:
+        return rng.standard_normal(shape)
+    out = np.empty(shape)
+    kernel("normals")(rng, out.reshape(-1))
+    return out
+
+
 NAMES = tuple(_SIGS)
 """Every kernel of the simulator (what :func:`warm_up` builds)."""
 
 
 __all__ = ["BT_K_SIZE", "LOAD_FIELDS", "NAMES", "TORQUE_CROSSTALK", "TORQUE_EXTRA", "TORQUE_HEATING",
-           "TORQUE_HYSTERESIS", "TORQUE_STATE", "kernel", "mj_function_address", "notes", "warm_up", "warmup_seconds"]
+           "TORQUE_HYSTERESIS", "TORQUE_STATE", "kernel", "mj_function_address", "notes", "standard_normal", "warm_up",
+           "warmup_seconds"]

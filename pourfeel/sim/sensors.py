@@ -212,8 +212,8 @@ def _white_colored_draw(white_rng: np.random.Generator, scale: np.ndarray, color
     shape = (rows, *sig.shape)
 
     def draw(_k0: int) -> np.ndarray:
-        wn = white_rng.standard_normal(shape)
-        cn = colored_rng.standard_normal((len(taus), *shape))  # the components' draws, in order
+        wn = kernels.standard_normal(white_rng, shape)
+        cn = kernels.standard_normal(colored_rng, (len(taus), *shape))  # the components' draws, in order
         out = np.empty(shape)
         kern(wn, scale, cn, drive, a, state, z, out)
         return out
@@ -624,7 +624,7 @@ class JointTorqueSensors:
 
     def _extend_walk(self) -> None:
         n = int(_WALK_HORIZON_S / _WALK_KNOT_S)
-        steps = self._drift_rng.standard_normal((n, N_JOINTS)) * self._walk_step
+        steps = kernels.standard_normal(self._drift_rng, (n, N_JOINTS)) * self._walk_step
         self._walk = np.concatenate([self._walk, self._walk[-1] + np.cumsum(steps, axis=0)])
         t_knot = np.arange(self._walk.shape[0])[:, None] * _WALK_KNOT_S
         self._knots = self.truth.offset_nm + self.truth.drift_rate_nmps * t_knot + self._walk
@@ -940,7 +940,7 @@ class ForceTorquePlate:
             nonlocal zi
             rows = np.multiply.outer((k0 + 1 + np.arange(n_out)) * out_dt, self.drift_rate)
             if has_noise:
-                w = noise_rng.standard_normal((n_in, 6)) * in_std
+                w = kernels.standard_normal(noise_rng, (n_in, 6)) * in_std
                 if fast is not None:
                     y = np.empty_like(w)
                     fast(w, zi, y)  # zi advanced in place

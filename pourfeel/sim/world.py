@@ -877,9 +877,9 @@ class SimCell:
         i = self._z_i
         if i >= _STATE_BLOCK:
             if self._q_noise > 0:
-                self._zq = self._r_q.standard_normal((_STATE_BLOCK, N_JOINTS))
+                self._zq = kernels.standard_normal(self._r_q, (_STATE_BLOCK, N_JOINTS))
             if self._dq_noise > 0:
-                self._zdq = self._r_dq.standard_normal((_STATE_BLOCK, N_JOINTS))
+                self._zdq = kernels.standard_normal(self._r_dq, (_STATE_BLOCK, N_JOINTS))
             i = 0
         self._z_i = i + 1
         return i

@@ -145,3 +145,22 @@ def test_an_unsafe_cache_folder_means_compiled_in_memory(monkeypatch):
     out = np.zeros(2 * kernels.LOAD_FIELDS)
     disp(0.0, 0.0, 4.0, 0.0, 0.0, 0.0, FingertipGrasp(0.04).constants, out)
     assert out[0] == out[kernels.LOAD_FIELDS] == 20.0  # the squeeze on both fingers
+
+
+def test_compiled_normal_draws_are_numpys_and_leave_the_generator_where_numpy_would():
+    from pourfeel.sim import kernels
+
+    for k, bg in enumerate((np.random.PCG64, np.random.Philox, np.random.SFC64)):
+        want, got = np.random.Generator(bg(100 + k)), np.random.Generator(bg(100 + k))
+        for shape in ((4000, 7), (3, 400, 7), (400, 2, 19), 5, (0, 7)):
+            a, b = want.standard_normal(shape), kernels.standard_normal(got, shape)
+            assert a.shape == b.shape and a.dtype == b.dtype == np.float64 and np.array_equal(a, b)
+        assert np.array_equal(want.integers(0, 2**62, 16), got.integers(0, 2**62, 16))
+    assert kernels._NORMALS_OK == [True]  # the compiled draw was used here
+
+
+def test_normal_draws_of_a_legacy_generator_are_numpys():
+    from pourfeel.sim import kernels
+
+    a = np.random.RandomState(3).standard_normal((50, 7))
+    assert np.array_equal(kernels.standard_normal(np.random.RandomState(3), (50, 7)), a)
