@@ -64,6 +64,7 @@ class EndEffectorWrench:
         qa = self._qadr
         qcontig = np.array_equal(qa, np.arange(qa[0], qa[0] + 7))
         self._qpos = self._data.qpos[int(qa[0]) : int(qa[0]) + 7] if qcontig else None
+        # (a view where the arm's columns are one block, else a copy refreshed by each kinematics call)
         self._jac = self._jac_full[:, self._cols]
         self._jac_t = self._jac.T
         self._kin_q: bytes | None = None
@@ -90,6 +91,8 @@ class EndEffectorWrench:
         fast = self._fast
         if fast is not None:
             self._rank_q = fast[0](*fast[1], q, self._jac_full, self._sid, fast[2], self._jjt_q)
+            if not isinstance(self._cols, slice):
+                np.take(self._jac_full, self._cols, axis=1, out=self._jac)
         else:
             self._kinematics_py(q)
         self._kin_q = key
@@ -103,6 +106,8 @@ class EndEffectorWrench:
         mujoco.mj_kinematics(self._model, d)
         mujoco.mj_comPos(self._model, d)  # mj_jac needs cdof and subtree_com
         mujoco.mj_jacSite(self._model, d, self._jacp, self._jacr, self._sid)
+        if not isinstance(self._cols, slice):  # the arm's columns are a copy here, not a view
+            np.take(self._jac_full, self._cols, axis=1, out=self._jac)
 
     def site_z(self, q: np.ndarray, site: int) -> float:
         """Height [m] in the base frame of site ``site`` (an id of this model) at joint angles

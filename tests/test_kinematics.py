@@ -189,3 +189,30 @@ def test_analytical_poured_weight_and_bad_site():
     assert np.allclose(analytical_poured_weight(np.array([3.0, 3.0]), np.array([3.0, 2.5])), [0.0, 0.5])
     with pytest.raises(PourfeelError, match="valid sites"):
         EndEffectorWrench(_payload_model(), site="wrist")
+
+
+def _chain_with_a_joint_between_the_arms(extra_after: int = 3) -> mujoco.MjModel:
+    """Seven hinges named as the Gen3's, with an eighth joint inside the chain: the arm's degrees
+    of freedom are then not one block of the model's."""
+    bodies, close = "", ""
+    for i in range(1, 8):
+        extra = '<joint name="extra" type="hinge" axis="1 0 0"/>' if i == extra_after + 1 else ""
+        axis = ("1 0 0", "0 1 0", "0 0 1")[i % 3]
+        bodies += (f'<body name="b{i}" pos="0.03 0 0.1"><joint name="joint_{i}" type="hinge" axis="{axis}"/>{extra}'
+                   '<geom type="capsule" size="0.02" fromto="0 0 0 0 0 0.1" mass="0.5"/>')
+        close += "</body>"
+    return mujoco.MjModel.from_xml_string(
+        f'<mujoco><worldbody>{bodies}<site name="end_effector" pos="0.01 0.02 0.1"/>{close}</worldbody></mujoco>')
+
+
+def test_an_arm_whose_joints_are_not_one_block_gets_the_pseudo_inverse_wrench():
+    m = _chain_with_a_joint_between_the_arms()
+    fast, plain = EndEffectorWrench(m), EndEffectorWrench(m)
+    plain._fast = None
+    assert not isinstance(fast._cols, slice)
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        q, tau = rng.normal(scale=0.6, size=7), rng.normal(scale=5.0, size=7)
+        want = np.linalg.pinv(fast.jacobian(q).T) @ tau
+        for ee in (fast, plain):
+            np.testing.assert_allclose(ee.wrench(q, tau), want, rtol=1e-9, atol=1e-9)
