@@ -17,8 +17,9 @@ Where to run (``RayTarget.address``, passed to ``ray.init(address=...)``):
 At most ``max_inflight`` trials are submitted at once (default: twice the cluster's CPUs, so a
 node never waits for its next trial while results, whole tables, stay bounded). A task that dies
 (a crash in native code, a lost node) is a failed trial in the index, as in the pool; it is not
-retried within the run, and a resume runs it again. Ctrl-C or SIGTERM cancels the trials in
-flight and keeps every finished one. A cluster runs no task of a campaign whose process died; a
+retried within the run, and a resume runs it again. Ctrl-C or SIGTERM stops submitting, lets the
+trials in flight finish for up to :data:`CANCEL_GRACE_S` (they are kept, as every finished one
+is), and cancels those still running; a second Ctrl-C cancels them at once. A cluster runs no task of a campaign whose process died; a
 ``local`` instance ends with it, but for two idle Ray agent processes when it is SIGKILLed (Ray
 2.61.0 sees its raylet gone and does not exit them). Every node must run the same pourfeel: each
 task checks a hash of the pourfeel code it imported against this process's, and a trial on a
@@ -54,6 +55,10 @@ from pourfeel.errors import ConfigError, PourfeelError
 
 RAY_HINT = 'Ray is not installed; install the extra with: pip install -e ".[ray]"'
 """The one line shown when a Ray backend is asked for without Ray installed."""
+
+CANCEL_GRACE_S = 10.0
+"""On Ctrl-C or SIGTERM, how long the trials in flight may still finish (and be kept) before the
+rest are cancelled [s]."""
 
 _ADDRESS_RE = re.compile(r"^(ray://)?(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9._-]+):(\d{1,5})$")
 MAX_INFLIGHT = 100_000
@@ -265,23 +270,36 @@ def run_on_ray(
         code = driver_code or code_id()
         queue = list(reversed(todo))
         inflight: dict[Any, int] = {}
+
+        def collect(timeout: float) -> None:
+            ready, _ = ray.wait(list(inflight), num_returns=1, timeout=timeout)
+            for ref in ready:
+                i = inflight.pop(ref)
+                try:
+                    got = ray.get(ref)
+                except ray.exceptions.RayError as exc:  # the task's worker or node died
+                    out = _Outcome(i, None, _task_error(exc), 0.0)
+                else:
+                    out = _outcome(root, info, specs[i], got)
+                record(out, specs[i])
+
         try:
             while queue or inflight:
                 while queue and len(inflight) < cap:
                     i = queue.pop()
                     inflight[task.remote(specs[i], fn, code)] = i
-                ready, _ = ray.wait(list(inflight), num_returns=1, timeout=0.5)  # short: Ctrl-C is seen
-                for ref in ready:
-                    i = inflight.pop(ref)
-                    try:
-                        got = ray.get(ref)
-                    except ray.exceptions.RayError as exc:  # the task's worker or node died
-                        out = _Outcome(i, None, _task_error(exc), 0.0)
-                    else:
-                        out = _outcome(root, info, specs[i], got)
-                    record(out, specs[i])
+                collect(0.5)  # short: Ctrl-C is seen
         except BaseException:
-            for ref in inflight:  # interrupted: nothing of this campaign keeps running on the cluster
+            # Interrupted: nothing of this campaign keeps running on the cluster. The trials in
+            # flight first get a short grace to finish, and are kept; only those still running
+            # after it are cancelled. (Cancelling a task whose result is on its way can crash
+            # this process inside Ray: a race in Ray's task manager, seen with Ray 2.61.0 as
+            # "Check failed: it != submissible_tasks_.end()", and a campaign's trials are short.)
+            with contextlib.suppress(BaseException):  # a second Ctrl-C: cancel the rest now
+                deadline = time.monotonic() + CANCEL_GRACE_S
+                while inflight and time.monotonic() < deadline:
+                    collect(max(0.0, deadline - time.monotonic()))
+            for ref in inflight:
                 with contextlib.suppress(Exception):
                     ray.cancel(ref, force=True)
             raise

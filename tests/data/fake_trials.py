@@ -82,6 +82,12 @@ def slow_run_trial(spec: TrialSpec):
     return fake_run_trial(spec)
 
 
+def hanging_run_trial(spec: TrialSpec):
+    """A trial that takes a minute (for the cancelled-campaign test)."""
+    time.sleep(60.0)
+    return fake_run_trial(spec)
+
+
 def failing_run_trial(spec: TrialSpec):
     """Trials 1 and 4 raise."""
     if spec.index in (1, 4):

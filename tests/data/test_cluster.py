@@ -24,7 +24,13 @@ from pourfeel.data.dataset import Dataset
 from pourfeel.errors import ConfigError
 
 from . import fake_trials
-from .fake_trials import crashing_run_trial, failing_run_trial, fake_run_trial, slow_run_trial
+from .fake_trials import (
+    crashing_run_trial,
+    failing_run_trial,
+    fake_run_trial,
+    hanging_run_trial,
+    slow_run_trial,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -211,6 +217,24 @@ def test_a_stop_keeps_finished_trials_and_a_resume_completes_them(tmp_path, loca
     assert rep.skipped == kept and rep.written == 10 - kept and not rep.failed
     run_campaign(tmp_path / "ref", p, fake_run_trial, workers=2, progress=False)
     assert_same_dataset(root, tmp_path / "ref", 10)
+
+
+def test_a_stop_cancels_the_trials_still_running_after_the_grace(tmp_path, local_ray, monkeypatch):
+    # no grace: the interrupt cancels the minute-long trials in flight, and a resume runs them all
+    monkeypatch.setattr(cluster, "CANCEL_GRACE_S", 0.0)
+    p = CampaignParams(trials=4, seed=6)
+    root = tmp_path / "ds"
+
+    def interrupt_soon() -> None:
+        time.sleep(2.0)  # the tasks are running by then
+        os.kill(os.getpid(), signal.SIGINT)
+
+    threading.Thread(target=interrupt_soon, daemon=True).start()
+    with pytest.raises(CampaignInterrupted, match="run the same command again") as exc:
+        run_campaign(root, p, hanging_run_trial, progress=False, ray=local_ray)
+    assert exc.value.report.interrupted and trial_files(root) == {}
+    rep = run_campaign(root, p, fake_run_trial, progress=False, ray=local_ray)
+    assert rep.written == 4 and not rep.failed
 
 
 def test_cli_collect_on_ray_matches_the_pool(tmp_path):
