@@ -180,15 +180,21 @@ def test_wrist_velocity_stays_inside_the_scaled_limits_and_stops(served, robot):
     dq7 = np.array(served.dq)[:, 6]
     assert np.abs(dq7).max() > 0.8 * vmax
     assert np.abs(dq7).max() <= vmax * 1.05
-    # Acceleration over 50 ms windows, not per step: the server runs in this process's Python
-    # thread, so on a busy machine it misses 1 ms cycles, repeating the last command and
-    # catching up at the next, and the cell samples its command once per 10 ms tick. A 10 ms
-    # window reads that jitter as up to 1.3x the limit on an idle machine.
+    # The server runs in this process's Python thread, paced by the wall clock: on a busy machine
+    # it falls behind and steps several 1 ms cycles at once, the driver's reply arrives for the
+    # last of them only, so a command repeats for a few steps and the next catches up (the
+    # driver's limiter steps by the period the robot reports). Any window of steps can therefore
+    # read above the limit (a 50 ms window read 1.13x in one CI run); the ramp as a whole, from
+    # rest to its top, cannot.
     def peak_acc(v, w=50):
         return float(np.abs(v[w:] - v[:-w]).max()) / (w * 1e-3)
 
-    cmd = np.array(served.cmd)
-    assert 0.9 * amax <= peak_acc(cmd) <= amax * 1.1  # the driver ramps at the scaled limit ...
+    cmd = np.abs(np.array(served.cmd))
+    first, top = int(np.argmax(cmd > 0.0)), int(np.argmax(cmd >= 0.98 * cmd.max()))
+    assert top > first + 20  # a ramp of many steps, not a jump
+    ramp = cmd[top] / ((top - first + 1) * 1e-3)
+    assert 0.9 * amax <= ramp <= 1.1 * amax  # the driver ramps at the scaled limit ...
+    assert peak_acc(cmd) <= 2.0 * amax  # (no window near a jump: one would read ~50x the limit)
     assert peak_acc(dq7) <= amax * 1.2  # ... and the wrist follows it
     rp = served.served.cell.config.robot  # the measured velocity carries its noise and encoder step
     assert abs(dq7[-1]) < 1e-3 + 4.0 * rp.joint_velocity_noise_std_radps + rp.joint_velocity_resolution_radps
