@@ -162,29 +162,38 @@ def _substeps_profile(mj_step: int, model: int, data: int, ctrl: np.ndarray, sen
     return q7
 
 
-_MJ_STEP: list[int | None] = []
+_C_FN: dict[tuple[str, str], int | None] = {}
+
+
+def _c_function(package: str, symbol: str) -> int | None:
+    """Address of the C function ``symbol`` in the shared library that the installed ``package``
+    ships and has loaded (``mujoco``: its ``libmujoco``; ``numpy``: the OpenBLAS of its wheel),
+    or None where no such library or symbol is found. Looked up once per process."""
+    key = (package, symbol)
+    if key not in _C_FN:
+        import ctypes
+        import glob
+        import importlib
+        import os
+
+        here = os.path.dirname(importlib.import_module(package).__file__)
+        patterns = {"mujoco": (os.path.join(here, "libmujoco.so*"), os.path.join(here, "libmujoco*.dylib")),
+                    "numpy": (here + ".libs/*openblas64_*", os.path.join(here, ".dylibs", "*openblas64_*"))}[package]
+        addr = None
+        for path in sorted(p for pattern in patterns for p in glob.glob(pattern)):
+            try:
+                addr = ctypes.cast(getattr(ctypes.CDLL(path), symbol), ctypes.c_void_p).value
+                break
+            except (OSError, AttributeError):
+                continue
+        _C_FN[key] = addr
+    return _C_FN[key]
 
 
 def mj_step_address() -> int | None:
     """Address of the C ``mj_step`` of the MuJoCo library the ``mujoco`` package loaded, or None
     where it cannot be found (the world then steps through the Python binding)."""
-    if not _MJ_STEP:
-        import ctypes
-        import glob
-        import os
-
-        import mujoco
-
-        addr = None
-        here = os.path.dirname(mujoco.__file__)
-        for path in sorted(glob.glob(os.path.join(here, "libmujoco.so*")) + glob.glob(os.path.join(here, "libmujoco*.dylib"))):
-            try:
-                addr = ctypes.cast(ctypes.CDLL(path).mj_step, ctypes.c_void_p).value
-                break
-            except (OSError, AttributeError):
-                continue
-        _MJ_STEP.append(addr)
-    return _MJ_STEP[0]
+    return _c_function("mujoco", "mj_step")
 
 
 # ------------------------------------------------------------------------ joint torque sensors
@@ -1305,29 +1314,10 @@ def _ee_kinematics(fk: int, fc: int, fj: int, fchol: int, model: int, data: int,
 _SIGS["ee_kinematics"] = (_ee_kinematics, (_i8(_i8, _i8, _i8, _i8, _i8, _i8, _A1, _i8[::1], _A1, _A2, _i8, _i8[::1],
                                                 _A2),))
 
-_MJ_FN: dict[str, int | None] = {}
-
-
 def mj_function_address(name: str) -> int | None:
     """Address of MuJoCo's C function ``name`` in the library the ``mujoco`` package loaded
     (None where it cannot be found): as :func:`mj_step_address`."""
-    if name not in _MJ_FN:
-        import ctypes
-        import glob
-        import os
-
-        import mujoco
-
-        addr = None
-        here = os.path.dirname(mujoco.__file__)
-        for path in sorted(glob.glob(os.path.join(here, "libmujoco.so*")) + glob.glob(os.path.join(here, "libmujoco*.dylib"))):
-            try:
-                addr = ctypes.cast(getattr(ctypes.CDLL(path), name), ctypes.c_void_p).value
-                break
-            except (OSError, AttributeError):
-                continue
-        _MJ_FN[name] = addr
-    return _MJ_FN[name]
+    return _c_function("mujoco", name)
 
 
 @intrinsic
@@ -1370,29 +1360,12 @@ def _call_mj_cholsolve(typingctx: Any, fn: Any, res: Any, mat: Any, vec: Any, n:
     return nt.void(fn, res, mat, vec, n), codegen
 
 
-_BLAS_FN: dict[str, int | None] = {}
-
-
 def blas_dgemv_address() -> int | None:
     """Address of ``cblas_dgemv`` in the OpenBLAS that numpy itself loaded (its wheel's
     ``scipy_cblas_dgemv64_``: 64-bit integers), or None where numpy was built against another
     BLAS: the function numpy's matmul calls for a matrix times a vector, so that compiled code
     can compute the same products bit for bit (the caller still checks that it does)."""
-    if "dgemv" not in _BLAS_FN:
-        import ctypes
-        import glob
-        import os
-
-        here = os.path.dirname(np.__file__)
-        addr = None
-        for path in sorted(glob.glob(here + ".libs/*openblas64_*") + glob.glob(os.path.join(here, ".dylibs", "*openblas64_*"))):
-            try:
-                addr = ctypes.cast(ctypes.CDLL(path).scipy_cblas_dgemv64_, ctypes.c_void_p).value
-                break
-            except (OSError, AttributeError):
-                continue
-        _BLAS_FN["dgemv"] = addr
-    return _BLAS_FN["dgemv"]
+    return _c_function("numpy", "scipy_cblas_dgemv64_")
 
 
 # The arrays the logged wrench and lip height read through their table EE (made once by the
@@ -1454,16 +1427,12 @@ def _log_tick_ee(PT: np.ndarray, EE: np.ndarray, tau: np.ndarray, bt: np.ndarray
     columns from the new torque mean (:func:`ee_solve`) minus their baseline ``ee0``. Returns
     the rank of J J^T; below 6 the wrench columns are left unwritten (the caller raises)."""
     rank, lip = _ee_pose_jit(EE, q, received)
-    row = buf[n]
-    cols = _pi1_jit(PT, G_COLS)
-    tmean = _pv1_jit(PT, G_TMEAN)
-    _log_tick_jit(tau, _pv2_jit(PT, G_TBUF), _pv1_jit(PT, G_TSUM), _pi1_jit(PT, G_TST), tmean, bt,
-                  _pv2_jit(PT, G_BBUF), _pv1_jit(PT, G_BSUM), _pi1_jit(PT, G_BST), _pv1_jit(PT, G_BMEAN), row,
-                  cols, t, q, dq, bt0, wrist, tilt, fz, lip, true_n, state, fb, ref, cmd)
+    _log_tick_packed_jit(PT, tau, bt, buf, n, t, q, dq, bt0, wrist, tilt, fz, lip, true_n, state, fb, ref, cmd)
     if rank < 6:
         return rank
-    w = _ee_solve_jit(EE, tmean)
-    c = cols[4]
+    w = _ee_solve_jit(EE, _pv1_jit(PT, G_TMEAN))
+    row = buf[n]
+    c = _pi1_jit(PT, G_COLS)[4]
     for j in range(6):
         row[c + j] = w[j] - ee0[j]
     return rank
@@ -1847,6 +1816,7 @@ _log_tick_jit = numba.njit(cache=False, error_model="numpy")(_log_tick)
 _SIGS["log_tick_packed"] = (_log_tick_packed, tuple(
     nt.void(_i8[::1], _A2, bt_t[:, :, ::1], _A2, _i8, _f8, _A1, _A1, _A1, _i8, _f8, _f8, _f8, _f8, _f8, _f8, _f8, _f8)
     for bt_t in (_i2, _f8)))
+_log_tick_packed_jit = numba.njit(cache=False, error_model="numpy")(_log_tick_packed)
 _ee_kinematics_jit = numba.njit(cache=False, error_model="numpy")(_ee_kinematics)
 _ee_pose_jit = numba.njit(cache=False, error_model="numpy")(_ee_pose)
 _ee_solve_jit = numba.njit(cache=False, error_model="numpy")(_ee_solve)
