@@ -283,14 +283,12 @@ def closed_loop_pour(
     ctl = PourController(cp, control_period=cell.dt, cup=cup_model(cell, cp))
     robot = SimRobot(cell)
     logger = None
-    lip = None
     if log:
 
         # the logged EE wrench uses the nominal model: what the robot itself can compute; the
         # logged lip height comes from the same kinematics at the same q
         ee = EndEffectorWrench(cell.nominal)
-        lip = _LipHeight(cell, ee)
-        logger = PourLogger(ee.wrench, lip=lip)
+        logger = PourLogger(ee.wrench, lip=_lip_height_of(cell, ee))
     cell.go_to_pour_pose()
     rec = _Recorder(cell, source_ml) if record else None
     # fill the 100 ms windows before the baseline starts
@@ -305,7 +303,7 @@ def closed_loop_pour(
     def on_tick(snap, reading, c: PourController) -> None:
         if logger is not None:
             logger.follow(snap.t - cell.dt, c.state == State.TILT, c.stop_t if c.outcome is not None else None)
-            _fill_extras(extras, cell, snap, c, reading.value_n, source_ml, logger, lip)
+            _fill_extras(extras, cell, snap, c, reading.value_n, source_ml, logger)
             logger.tick(snap, extras)
         if rec is not None:
             rec(snap, int(c.state), reading.value_n, c.reference_n)
@@ -325,7 +323,7 @@ def closed_loop_pour(
             robot.tick()
             snap = robot.read()
             robot.command_wrist_velocity(0.0)
-            _fill_extras(extras, cell, snap, ctl, math.nan, source_ml, logger, lip)
+            _fill_extras(extras, cell, snap, ctl, math.nan, source_ml, logger)
             logger.tick(snap, extras)
             k += 1
     duration = (trace.done_t - trace.start_t) if trace.done_t == trace.done_t else cell.t - trace.start_t
@@ -338,7 +336,7 @@ def closed_loop_pour(
     return res
 
 
-def _LipHeight(cell: SimCell, ee: EndEffectorWrench) -> LipHeight:
+def _lip_height_of(cell: SimCell, ee: EndEffectorWrench) -> LipHeight:
     """:meth:`SimCell.lip_height_above_receiver`'s arithmetic with the lip from ``ee``'s kinematics
     (the same nominal model, so the same lip position bit for bit), which the logged wrench at
     the same q then reuses: one ``mj_kinematics`` per logged tick instead of two."""
@@ -351,7 +349,7 @@ _ROWS_FROM = Phase.PRE_TILT
 
 
 def _fill_extras(ex, cell: SimCell, snap, c: PourController, feedback_n: float, source_ml: float,
-                 logger, lip: LipHeight | None = None) -> None:
+                 logger) -> None:
     """Per-tick values the logger needs from the world and the controller (left as they are on
     the ticks where it writes no row: idle, the baseline, done)."""
     phase = logger.phase
@@ -361,7 +359,7 @@ def _fill_extras(ex, cell: SimCell, snap, c: PourController, feedback_n: float, 
     fz = float(ft[-1, 2]) if ft.shape[0] else 0.0
     base = logger.ft_fz_baseline
     fz0 = base if base == base else fz
-    if lip is not None:  # the logger computes the height from it
+    if logger.computes_lip:  # from the weight received
         ex.received_n = fz - fz0
     else:
         ex.lip_height_m = cell.lip_height_above_receiver(snap.q, fz - fz0)

@@ -5,14 +5,14 @@ import math
 import numpy as np
 
 from pourfeel.kinematics import EndEffectorWrench
-from pourfeel.pour import _LipHeight
+from pourfeel.pour import _lip_height_of
 from pourfeel.sim.world import SimCell
 
 
 def test_lip_height_from_the_wrench_kinematics_is_the_cells():
     cell = SimCell(source_ml=200.0, seed=0, tactile=False)
     ee = EndEffectorWrench(cell.nominal)
-    lip = _LipHeight(cell, ee)
+    lip = _lip_height_of(cell, ee)
     rng = np.random.default_rng(1)
     q0 = cell.waypoints["pour"]
     for k in range(200):

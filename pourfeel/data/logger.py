@@ -211,6 +211,7 @@ class LipHeight:
     def __init__(self, ee: EndEffectorWrench, site: int, rho_g: float, area_m2: float, bottom_z_m: float) -> None:
         self.ee, self.site = ee, int(site)
         self.rho_g, self.area_m2, self.bottom_z_m = float(rho_g), float(area_m2), float(bottom_z_m)
+        self._k = np.array([self.rho_g, self.area_m2, self.bottom_z_m])  # as the compiled tick reads them
 
     def __call__(self, q: np.ndarray, received_n: float) -> float:
         depth = max(received_n, 0.0) / self.rho_g / self.area_m2
@@ -234,13 +235,12 @@ def _ee_table(lip: LipHeight) -> np.ndarray | None:
         return None
     fk, fc, fj, fchol, model, data, qpos, qadr = fast[1]
     d = ee._data
-    arrays = (qpos, qadr, ee._jac_full, fast[2], ee._jjt_q, ee._rhs, ee._out, d.site_xpos,
-              np.array([lip.rho_g, lip.area_m2, lip.bottom_z_m]))
+    # every array is held by the kinematics or the LipHeight, so the addresses stay valid
+    arrays = (qpos, qadr, ee._jac_full, fast[2], ee._jjt_q, ee._rhs, ee._out, d.site_xpos, lip._k)
     assert len(arrays) == kernels.E_ARRAYS
     tail = (fk, fc, fj, fchol, fns[0], fns[1], model, data, ee._sid, lip.site, ee._cols.start, ee._jac_full.shape[1])
     assert len(tail) == kernels.E_TAIL
     EE = kernels.address_table(arrays, tail)
-    lip._table_arrays = arrays  # the addresses stay valid while the LipHeight holds them
     if "ok" not in _EE_AGREES:
         _EE_AGREES["ok"] = _ee_agrees(lip, EE)
     ee._kin_q = None  # the check moved the kinematics
@@ -354,6 +354,12 @@ class PourLogger:
     def baselines(self) -> dict[str, np.ndarray | float]:
         """The frozen baselines: ``ee_wrench`` (6,), ``biotac`` (38,) [counts], ``ft_fz`` [N]."""
         return {"ee_wrench": self._ee0.copy(), "biotac": self._bt0.copy(), "ft_fz": self._fz0}
+
+    @property
+    def computes_lip(self) -> bool:
+        """The logger computes the lip height column itself (it was made with a :class:`LipHeight`):
+        the ticks' extras give ``received_n``, not ``lip_height_m``."""
+        return self._lip is not None
 
     @property
     def ft_fz_baseline(self) -> float:
@@ -534,15 +540,12 @@ class PourLogger:
         if PT is None:
             PT = self._tick_PT = _window_table(tw, bw)
         tilt = snap.tilt if ex.tilt is None else ex.tilt
-        if self._ee_fused:
-            EE = self._EE
-            if EE is None:
-                EE = self._EE = _ee_table(self._lip)
-                if EE is None:
-                    self._ee_fused = False
+        if self._ee_fused and self._EE is None:  # first row: the table, or the Python kinematics for good
+            self._EE = _ee_table(self._lip)
+            self._ee_fused = self._EE is not None
         if self._ee_fused:
             try:
-                rank = self._ee_kernel(PT, EE, tau, bt, self._buf, self._n, t, q, snap.dq, self._bt0, self._ee0,
+                rank = self._ee_kernel(PT, self._EE, tau, bt, self._buf, self._n, t, q, snap.dq, self._bt0, self._ee0,
                                        WRIST_JOINT, tilt, self._fz - self._fz0, ex.received_n, ex.true_poured_n,
                                        float(ex.state), ex.feedback_n, ex.reference_n, ex.wrist_cmd)
             except TypeError:  # a block of another type or layout: the general path

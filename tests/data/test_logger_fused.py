@@ -100,11 +100,11 @@ def test_the_compiled_wrench_and_lip_log_what_the_python_kinematics_log(monkeypa
 
 def _cell_lip():
     from pourfeel.kinematics import EndEffectorWrench
-    from pourfeel.pour import _LipHeight
+    from pourfeel.pour import _lip_height_of
     from pourfeel.sim.world import SimCell
 
     cell = SimCell(source_ml=200.0, seed=0, tactile=False)
-    return cell, _LipHeight(cell, EndEffectorWrench(cell.nominal))
+    return cell, _lip_height_of(cell, EndEffectorWrench(cell.nominal))
 
 
 def test_the_compiled_wrench_kernel_is_the_python_wrench_bit_for_bit():
