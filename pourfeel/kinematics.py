@@ -91,10 +91,10 @@ class EndEffectorWrench:
         fast = self._fast
         if fast is not None:
             self._rank_q = fast[0](*fast[1], q, self._jac_full, self._sid, fast[2], self._jjt_q)
-            if not isinstance(self._cols, slice):
-                np.take(self._jac_full, self._cols, axis=1, out=self._jac)
         else:
             self._kinematics_py(q)
+        if not isinstance(self._cols, slice):  # the arm's columns are a copy here, not a view
+            np.take(self._jac_full, self._cols, axis=1, out=self._jac)
         self._kin_q = key
 
     def _kinematics_py(self, q: np.ndarray) -> None:
@@ -106,8 +106,6 @@ class EndEffectorWrench:
         mujoco.mj_kinematics(self._model, d)
         mujoco.mj_comPos(self._model, d)  # mj_jac needs cdof and subtree_com
         mujoco.mj_jacSite(self._model, d, self._jacp, self._jacr, self._sid)
-        if not isinstance(self._cols, slice):  # the arm's columns are a copy here, not a view
-            np.take(self._jac_full, self._cols, axis=1, out=self._jac)
 
     def site_z(self, q: np.ndarray, site: int) -> float:
         """Height [m] in the base frame of site ``site`` (an id of this model) at joint angles
@@ -180,7 +178,8 @@ def _agrees(ee: EndEffectorWrench, fast: tuple) -> bool:
             q = q0 + rng.normal(scale=0.7, size=7) if k else q0
             ee._kinematics_py(q)
             jac_py[:] = ee._jac_full
-            want = np.matmul(ee._jac, ee._jac_t)
+            jac = ee._jac_full[:, ee._cols]  # (ee._jac is refreshed by _kinematics, not here)
+            want = np.matmul(jac, jac.T)
             rank = mujoco.mju_cholFactor(want, 1e-12)
             xpos = ee._data.site_xpos.copy()
             got = fast[0](*fast[1], q, jac_fast, ee._sid, fast[2], jjt)
