@@ -30,7 +30,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from revisions import export_revision
+from revisions import export_revision, tree_env
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_S = 30.0
@@ -42,9 +42,8 @@ def _collect(root: Path, out: Path, trials: int, workers: int | None) -> float:
     cmd = [sys.executable, "-m", "pourfeel.cli", "collect", "--trials", str(trials), "--out", str(out), "--json"]
     if workers:
         cmd += ["--workers", str(workers)]
-    env = dict(os.environ, PYTHONPATH=str(root))
     t0 = time.perf_counter()
-    res = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True)
+    res = subprocess.run(cmd, cwd=root, env=tree_env(root), capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if res.returncode != 0:
         raise SystemExit(f"collect in {root} failed ({res.returncode}): {res.stderr.strip()[-2000:]}")

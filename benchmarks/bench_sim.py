@@ -64,7 +64,7 @@ except ModuleNotFoundError:  # run from a checkout without `pip install -e .`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import mujoco  # noqa: E402
-from revisions import export_revision  # noqa: E402
+from revisions import export_revision, tree_env  # noqa: E402
 
 from pourfeel.control.controller import PourController  # noqa: E402
 from pourfeel.control.feedback import FTFeedback  # noqa: E402
@@ -270,16 +270,10 @@ print(json.dumps({{n: bench_sim.measure(n, 1) for n in {names!r}}}))
 """
 
 
-def _child_env(root: Path, extra: dict | None = None) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(root))
-    env.update(extra or {})
-    return env
-
-
 def _timed_child(root: Path, names: list[str], cpu: int) -> dict:
     """One plain timing of each workload by the checkout at ``root``, in a fresh process."""
     code = _CHILD.format(root=str(root), cpu=cpu, names=names)
-    out = subprocess.run([sys.executable, "-c", code], cwd=root, env=_child_env(root), check=True,
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, env=tree_env(root), check=True,
                          capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 
@@ -327,7 +321,7 @@ def warmup() -> dict:
     """Kernel warm-up of a fresh process: empty cache (compile and save), then warm cache (load)."""
     tmp = Path(tempfile.mkdtemp(prefix="bench_sim_cache_"))
     try:
-        env = _child_env(ROOT, {"POURFEEL_CACHE_DIR": str(tmp / "cache")})
+        env = tree_env(ROOT, POURFEEL_CACHE_DIR=str(tmp / "cache"))
         res = {}
         for label in ("empty_cache", "warm_cache"):
             out = subprocess.run([sys.executable, "-c", _WARM], cwd=ROOT, env=env, check=True, capture_output=True,

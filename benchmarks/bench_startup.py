@@ -35,7 +35,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from revisions import export_revision
+from revisions import export_revision, tree_env
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -80,8 +80,8 @@ print(json.dumps(out))
 
 
 def _child(root: Path, code: str, *args: str) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(root))
-    res = subprocess.run([sys.executable, "-c", code, *args], cwd=root, env=env, capture_output=True, text=True)
+    res = subprocess.run([sys.executable, "-c", code, *args], cwd=root, env=tree_env(root), capture_output=True,
+                         text=True)
     ended = time.time()
     if res.returncode != 0:
         raise SystemExit(f"child in {root} failed: {res.stderr.strip()[-2000:]}")

@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from revisions import export_revision
+from revisions import export_revision, tree_env
 
 from pourfeel.estimators.features import KINDS, synthetic_trials
 from pourfeel.estimators.networks import Estimator, init_state
@@ -139,7 +139,7 @@ def unpack_baseline(rev: str, into: str) -> str:
 
 def baseline_run(tree: str, kind: str, args: argparse.Namespace) -> dict[str, Any]:
     """The full regime for ``kind`` with the pourfeel package in ``tree``, in a child process."""
-    env = {**os.environ, "PYTHONPATH": tree, "PYTHONDONTWRITEBYTECODE": "1"}
+    env = tree_env(tree, PYTHONDONTWRITEBYTECODE="1")
     res = subprocess.run([sys.executable, "-c", _BASELINE_CHILD, kind, str(args.trials), str(args.rows_per_trial),
                           str(args.seed), str(args.epochs)], env=env, cwd=tree, capture_output=True, text=True,
                          check=False)
